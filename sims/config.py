@@ -216,6 +216,10 @@ class Settings(BaseSettings):
     # services
     arms: tuple[Literal["left", "right"], ...] = ("left", "right")
     queue_size: int = Field(default=1024, ge=1, description="bounded input queue per service")
+    inline_budget_us: float = Field(
+        default=1000.0, ge=0,
+        description="a handler quicker than this runs on Zenoh's thread; a slower one's samples queue (0: always queue)",
+    )
     seed: int = Field(default=0, ge=0, description="simulator seed")
 
     @field_validator("m")

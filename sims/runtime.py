@@ -2,11 +2,17 @@
 stats once a second, one bounded work queue, clean shutdown on SIGINT/SIGTERM.
 
 A service is a :class:`Node` plus handlers: ``handler(message) -> message | None``;
-what a handler returns is published. Zenoh's callbacks only hand payloads to the
-queue (they run on Zenoh's threads and must not block); one worker thread decodes and
-runs the handlers, so a service's pure core is never entered from two threads.
-A full queue drops the newest payload and counts it (``queue_full``): a slow consumer
-never stalls the publisher.
+what a handler returns is published. One lock guards the handlers, so a service's
+pure core is never entered from two threads at once.
+
+Where a handler runs, for a node made with ``inline=True``: a sample is handled at once on the Zenoh thread that delivered
+it (no thread hand-off: the floor's path) while the node is keeping up, that is while
+nothing is queued, no other handler is running and the handler's recent steps were
+quick (under ``inline_budget_us``). Otherwise it goes to the bounded queue and the
+worker thread handles it in order; a full queue drops the newest payload and counts it
+(``queue_full``). So a slow handler never back-pressures Zenoh: after one slow step,
+its samples queue (and drop, counted) instead of holding Zenoh's thread, and a slow
+consumer never stalls the publisher. Timers and ``call_soon`` run on the worker.
 """
 
 from __future__ import annotations
@@ -35,9 +41,15 @@ log = logging.getLogger("sims")
 
 Handler = Callable[[Any], BaseModel | None]
 
+# Python handlers run on Zenoh's receive threads and serialise on the interpreter lock
+# anyway: a second receive worker only adds lock hand-offs (measured: in one process at
+# 1 kHz, p99 4.5 to 19 ms with one against 9 to 50 ms with two). A ZENOH_RUNTIME given
+# in the environment wins.
+ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}
 TX_QUEUE_BATCHES = 16
 WAIT_BEFORE_DROP_US = 20_000
+SLOW_STEPS_BACKOFF = 100  # after a slow step, this many quick ones before handling inline again
 
 
 def zenoh_config(settings: Settings) -> zenoh.Config:
@@ -48,6 +60,7 @@ def zenoh_config(settings: Settings) -> zenoh.Config:
     first holds it; failing to bind is not fatal), plus an ephemeral port, so that gossip
     scouting can connect the peers to each other directly.
     """
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # read when the first session opens
     z = settings.zenoh
     if z.config_file is not None:
         try:
@@ -163,10 +176,15 @@ class Node:
     """One service instance on the bus. Use as a context manager; then :meth:`spin`.
 
     With a :class:`Composition`, the node uses the composition's session and stop event
-    (and leaves the session open for the others)."""
+    (and leaves the session open for the others).
+
+    ``inline=True`` lets samples be handled on Zenoh's thread (see the module's
+    docstring): for services whose every action is a handler, timer or ``call_soon``.
+    Without it, handlers run only on the thread that calls :meth:`serve_until`, between
+    the caller's own steps."""
 
     def __init__(self, settings: Settings, service: str, instance: str,
-                 composition: Composition | None = None) -> None:
+                 composition: Composition | None = None, inline: bool = False) -> None:
         self.settings = settings
         self.service = service
         self.instance = instance
@@ -178,7 +196,16 @@ class Node:
         self.step_us = Percentiles()
         self.composition = composition
         self.stop = composition.stop if composition is not None else threading.Event()
-        self._queue: queue.Queue = queue.Queue(maxsize=settings.queue_size)
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._queue_max = settings.queue_size
+        self._lock = threading.Lock()  # held while a handler, timer or call_soon runs
+        self._pending = 0  # queued or being handled by the worker; changed under _count_lock
+        self._count_lock = threading.Lock()
+        self._inline_budget_ns = int(settings.inline_budget_us * 1000) if inline else 0
+        # quick steps still needed before handling inline again (a budget of 0: never)
+        self._backoff = 0 if self._inline_budget_ns > 0 else SLOW_STEPS_BACKOFF
+        self.queued = 0  # samples that went through the queue rather than inline
+        self._failed: BaseException | None = None  # a handler that raised on Zenoh's thread
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         self._timers: list[tuple[float, Callable[[], None]]] = []
@@ -232,18 +259,40 @@ class Node:
         self.published += 1
 
     def subscribe(self, key: str, model: type[BaseModel], handler: Handler, publish_to: str | None = None) -> None:
-        """Decode what arrives on ``key`` as ``model``, call ``handler`` on the worker
-        thread, publish its result on ``publish_to``."""
+        """Decode what arrives on ``key`` as ``model``, call ``handler`` (inline or on the
+        worker, see the module's docstring), publish its result on ``publish_to``."""
         assert self.session is not None, "subscribe() needs an open Node"
-        q = self._queue
+        lock, work = self._lock, self._work
+        if publish_to is not None:
+            self.publisher(publish_to)  # declared here, never from Zenoh's thread
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                q.put_nowait((model, handler, publish_to, sample.payload.to_bytes(), time.time_ns()))
-            except queue.Full:
+        def on_sample(sample: zenoh.Sample) -> None:  # on Zenoh's thread
+            item = (model, handler, publish_to, sample.payload.to_bytes(), time.time_ns())
+            if self._pending == 0 and self._backoff == 0 and lock.acquire(blocking=False):
+                try:
+                    if self._pending == 0:  # nothing older waits: in order to handle now
+                        try:
+                            work(item)
+                        except Exception as exc:  # a bug: stop the service as the worker would
+                            self._failed = exc
+                            self.stop.set()
+                        return
+                finally:
+                    lock.release()
+            self._enqueue(item)
+
+        cb = zenoh.handlers.Callback(on_sample, indirect=False)  # no extra Python thread
+        self._declared.append(self.session.declare_subscriber(key, cb))
+
+    def _enqueue(self, item: tuple | Callable[[], None], bounded: bool = True) -> None:
+        with self._count_lock:
+            if bounded and self._pending >= self._queue_max:
                 self.dropped["queue_full"] += 1
-
-        self._declared.append(self.session.declare_subscriber(key, on_sample))
+                return
+            self._pending += 1
+            if not callable(item):
+                self.queued += 1
+        self._queue.put(item)
 
     def queryable(self, key: str, on_query: Callable[[zenoh.Query], None]) -> None:
         """Answer queries on ``key``. ``on_query`` runs on Zenoh's thread: keep it short."""
@@ -256,16 +305,14 @@ class Node:
 
     def call_soon(self, fn: Callable[[], None]) -> None:
         """Run ``fn`` on the worker thread (from any thread: results of background work)."""
-        self._queue.put(fn)
+        self._enqueue(fn, bounded=False)
 
     def drop(self, reason: str) -> None:
         self.dropped[reason] += 1
 
     # running ---------------------------------------------------------------------
-    def _work(self, item: tuple | Callable[[], None]) -> None:
-        if callable(item):
-            item()
-            return
+    def _work(self, item: tuple) -> None:
+        """Decode and handle one sample; the caller holds ``_lock``."""
         model, handler, publish_to, payload, self.rx_ns = item
         self.received += 1
         try:
@@ -276,10 +323,29 @@ class Node:
             return
         t0 = time.perf_counter_ns()
         out = handler(message)
-        if out is not None and publish_to is not None:
-            self.publisher(publish_to).put(encode(out))
+        payload = encode(out) if out is not None and publish_to is not None else None
+        # the step: handler and encoding, not the put (within one process, a put runs
+        # the local subscribers' handlers before it returns)
+        step_ns = time.perf_counter_ns() - t0
+        if payload is not None:
+            self._publishers[publish_to].put(payload)
             self.published += 1
-        self.step_us.add((time.perf_counter_ns() - t0) / 1000.0)
+        self.step_us.add(step_ns / 1000.0)
+        if step_ns > self._inline_budget_ns:
+            self._backoff = SLOW_STEPS_BACKOFF
+        elif self._backoff:
+            self._backoff -= 1
+
+    def _run_queued(self, item: tuple | Callable[[], None]) -> None:
+        with self._lock:
+            try:
+                if callable(item):
+                    item()
+                else:
+                    self._work(item)
+            finally:
+                with self._count_lock:
+                    self._pending -= 1
 
     def stats(self) -> Stats:
         self._stats_seq += 1
@@ -295,7 +361,7 @@ class Node:
             dropped=dict(self.dropped),
             step_us_p50=self.step_us.p(0.5),
             step_us_p99=self.step_us.p(0.99),
-            extra=dict(self.extra),
+            extra={**self.extra, "queued": self.queued} if self._inline_budget_ns else dict(self.extra),
         )
 
     def before_stats(self, fn: Callable[[], None]) -> None:
@@ -323,18 +389,22 @@ class Node:
         while not self.stop.is_set():
             remaining = (deadline_ns - time.time_ns()) * 1e-9
             if remaining <= 0:
-                return
+                break
             now = time.monotonic()
             for i, (period, fn) in enumerate(timers):
                 if now >= due[i]:
-                    fn()
+                    with self._lock:
+                        fn()
                     due[i] = max(due[i] + period, now)
             wait = min(min(due) - time.monotonic(), remaining, 0.1)
             try:
                 item = q.get(timeout=max(wait, 0.0)) if wait > 0 else q.get_nowait()
             except queue.Empty:
                 continue
-            self._work(item)
+            self._run_queued(item)
+        if self._failed is not None:
+            failed, self._failed = self._failed, None
+            raise failed
 
 
 def install_signal_handlers(stop: threading.Event) -> None:

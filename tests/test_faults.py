@@ -141,25 +141,34 @@ def test_router_restart(tmp_path) -> None:
         r.wait(timeout=5)
 
 
-def test_a_slow_consumer_drops_and_counts_but_never_stalls_the_publisher(bus) -> None:
-    """A bounded queue: the slow handler sees what fits, the rest is counted as dropped,
-    and the publisher (here blocking on congestion, the strictest case) is never held."""
-    import zenoh
-
-    from sims import keys
+def _features(seq: int) -> bytes:
     from sims.codec import encode
     from sims.messages import Features, Header
 
+    return encode(Features(header=Header(seq=seq, stamp_ns=seq), arm="left", f1=0.1, f2=0.1, f3=0.1))
+
+
+@pytest.mark.parametrize("inline", [False, True], ids=["queued", "inline"])
+def test_a_slow_consumer_drops_and_counts_but_never_stalls_the_publisher(bus, inline: bool) -> None:
+    """A bounded queue: the slow handler sees what fits, the rest is counted as dropped,
+    and the publisher (here blocking on congestion, the strictest case) is never held.
+    A node that handles samples on Zenoh's thread (inline) moves a slow handler's
+    samples to the queue after its first slow step, so the same holds."""
+    import zenoh
+
+    from sims import keys
+    from sims.messages import Features
+
     slow_settings = bus.settings(queue_size=50)
     handled = []
-    with Node(slow_settings, "test", "slow") as slow, Node(bus.settings(), "test", "fast") as fast:
+    with Node(slow_settings, "test", "slow", inline=inline) as slow, Node(bus.settings(), "test", "fast") as fast:
         slow.subscribe(keys.features(slow.ns, "left"), Features, lambda f: (time.sleep(0.005), handled.append(f)))
         pub = fast.session.declare_publisher(keys.features(fast.ns, "left"), congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(1.0)  # discovery
         n = 2000
         t0 = time.perf_counter()
         for seq in range(n):
-            pub.put(encode(Features(header=Header(seq=seq, stamp_ns=seq), arm="left", f1=0.1, f2=0.1, f3=0.1)))
+            pub.put(_features(seq))
         put_s = time.perf_counter() - t0
         end = time.monotonic() + 10
         while time.monotonic() < end and slow.received + slow.dropped["queue_full"] < n:
@@ -168,3 +177,60 @@ def test_a_slow_consumer_drops_and_counts_but_never_stalls_the_publisher(bus) ->
     assert slow.received + slow.dropped["queue_full"] == n
     assert slow.dropped["queue_full"] > 0 and len(handled) == slow.received
     assert put_s < 2.0, f"the publisher was held for {put_s:.2f} s"
+    if inline:
+        assert slow.queued >= slow.received - 1  # only the first, before it was known slow
+
+
+def test_an_inline_node_handles_in_order_on_zenohs_thread_and_queues_only_while_slow(bus) -> None:
+    """Quick steps run on Zenoh's thread (no hand-off); a run of slow steps sends the
+    samples through the queue; back to quick, back inline. Order is kept throughout
+    and every sample is either handled or counted."""
+    import threading
+
+    from sims import keys
+    from sims.messages import Features
+
+    handled: list[tuple[int, bool]] = []
+    main = threading.current_thread()
+
+    def handler(f: Features) -> None:
+        if 100 <= f.header.seq < 110:
+            time.sleep(0.004)  # slower than the 1 ms budget
+        handled.append((f.header.seq, threading.current_thread() is main))
+
+    with Node(bus.settings(), "test", "inline", inline=True) as node, Node(bus.settings(), "test", "pub") as src:
+        node.subscribe(keys.features(node.ns, "left"), Features, handler)
+        pub = src.publisher(keys.features(src.ns, "left"))
+        time.sleep(1.0)  # discovery
+        n = 600
+        for seq in range(n):
+            pub.put(_features(seq))
+            node.serve_until(time.time_ns() + 1_000_000)  # the worker, for what is queued
+        end = time.monotonic() + 10
+        while time.monotonic() < end and node.received + sum(node.dropped.values()) < n:
+            node.serve_until(time.time_ns() + 1e8)
+    seqs = [s for s, _ in handled]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    assert node.received + sum(node.dropped.values()) == n
+    on_worker = {s for s, w in handled if w}
+    assert not any(w for s, w in handled if s < 100), "quick steps before the slow run ran on Zenoh's thread"
+    assert on_worker & set(range(101, 211)), "after a slow step, samples went through the queue"
+    assert not any(w for s, w in handled if s >= 400), "back to quick steps, back inline"
+
+
+def test_a_handler_that_raises_on_zenohs_thread_stops_the_node(bus) -> None:
+    """A bug in a handler stops the service as it would on the worker (the supervisor
+    restarts it), not a traceback swallowed on Zenoh's thread."""
+    from sims import keys
+    from sims.messages import Features
+
+    def handler(f: Features) -> None:
+        raise RuntimeError("a bug")
+
+    with Node(bus.settings(), "test", "inline", inline=True) as node, Node(bus.settings(), "test", "pub") as src:
+        node.subscribe(keys.features(node.ns, "left"), Features, handler)
+        pub = src.publisher(keys.features(src.ns, "left"))
+        time.sleep(1.0)
+        pub.put(_features(0))
+        with pytest.raises(RuntimeError, match="a bug"):
+            node.serve_until(time.time_ns() + 3e9)

@@ -11,7 +11,7 @@ from sims.runtime import Composition, Node, instance_name
 
 def main(settings: Settings, arm: str, duration_s: float | None = None, composition: Composition | None = None) -> None:
     extractor = FeatureExtractor.from_settings(arm, settings)
-    with Node(settings, "feature-extractor", instance_name(arm), composition) as node:
+    with Node(settings, "feature-extractor", instance_name(arm), composition, inline=True) as node:
 
         def on_frame(frame: KinematicsFrame) -> Features | None:
             if frame.stale:

@@ -54,7 +54,7 @@ class Estimating:
 def main(settings: Settings, arm: str, impl: str, duration_s: float | None = None,
          composition: Composition | None = None) -> None:
     state = Estimating(create(impl, settings, arm), arm)
-    with Node(settings, "intent-estimator", instance_name(f"{arm}-{impl}"), composition) as node:
+    with Node(settings, "intent-estimator", instance_name(f"{arm}-{impl}"), composition, inline=True) as node:
         ns = node.ns
 
         def note() -> None:

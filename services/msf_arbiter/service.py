@@ -71,7 +71,7 @@ def main(settings: Settings, duration_s: float | None = None, composition: Compo
     arbiter = MsfArbiter(RampParams.from_settings(settings))
     choice = EstimatorChoice(settings.arbiter_estimator)
     latency = Percentiles()
-    with Node(settings, "msf-arbiter", instance_name(), composition) as node:
+    with Node(settings, "msf-arbiter", instance_name(), composition, inline=True) as node:
         msf_key = keys.msf(node.ns)
         node.extra.update(estimator=choice.name, msf=arbiter.msf, estimator_switches=0, shadow=0)
 

@@ -13,7 +13,7 @@ import zenoh
 
 def relay(session: zenoh.Session, key_in: str, key_out: str):  # noqa: ANN201
     pub = session.declare_publisher(key_out, express=True)
-    return pub, session.declare_subscriber(key_in, lambda s: pub.put(s.payload))
+    return pub, session.declare_subscriber(key_in, zenoh.handlers.Callback(lambda s: pub.put(s.payload), indirect=False))
 
 
 def main(argv: list[str]) -> None:
