@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import csv
 from collections.abc import Iterable, Iterator
-from dataclasses import astuple, dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 from services.feature_extractor.features import FeatureExtractor
 from services.intent_estimator.estimators import IntentEstimator, create
@@ -21,8 +21,7 @@ from sims.messages import ARMS, KinematicsFrame
 COLUMNS = ("seq", "t", "arm", "f1", "f2", "f3", "u_fine", "u_neutral", "u_coarse", "label", "confidence", "msf_arm", "msf")
 
 
-@dataclass(frozen=True, slots=True)
-class Row:
+class Row(NamedTuple):
     seq: int
     t: float
     arm: str
@@ -76,7 +75,7 @@ def write_trace(path: Path | str, rows: Iterable[Row]) -> int:
             w = csv.writer(f)
             w.writerow(COLUMNS)
             for row in rows:
-                w.writerow(astuple(row))
+                w.writerow(row)
                 n += 1
     except OSError as exc:
         raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None

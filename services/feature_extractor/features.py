@@ -62,9 +62,8 @@ class _Velocity:
         self._v: Vec = (0.0, 0.0, 0.0)
 
     def update(self, side: Side, t: float) -> Vec:
-        if side.velocity is not None:
-            v = side.velocity
-        else:
+        v = side.velocity
+        if v is None:
             p = side.position
             if self._last_pos is None or self._last_t is None or t <= self._last_t:
                 v = self._v
@@ -92,21 +91,33 @@ class FeatureExtractor:
         self._total: deque[float] = deque(maxlen=n)
 
     def update(self, frame: KinematicsFrame) -> tuple[float, float, float]:
-        # both arms' speeds for f3; this arm's velocity and tool axis for f1, f2
+        # both arms' speeds for f3; this arm's velocity and tool axis for f1, f2.
+        # (speed_feature and alignment_feature, written out: this runs per frame per arm)
         p = self.params
-        t = frame.header.stamp_ns * 1e-9
         left, right = frame.left, frame.right
         ls, rs = (left.leader, right.leader) if self._leader else (left.follower, right.follower)
+        t = frame.header.stamp_ns * 1e-9
         vl = self._vel_left.update(ls, t)
         vr = self._vel_right.update(rs, t)
         sl = math.sqrt(vl[0] * vl[0] + vl[1] * vl[1] + vl[2] * vl[2])
         sr = math.sqrt(vr[0] * vr[0] + vr[1] * vr[1] + vr[2] * vr[2])
-        side, v, speed = (ls, vl, sl) if self._is_left else (rs, vr, sr)
-        f1 = min(speed / p.v_ref, 1.0)  # speed_feature, with the speed already at hand
-        f2 = alignment_feature(v, tool_axis(side.rotation), p.min_speed)
-        self._diff.append(abs(sl - sr))
-        self._total.append(sl + sr)
-        f3 = min(sum(self._diff) / (sum(self._total) + EPS), 1.0)
+        if self._is_left:
+            side, v, speed = ls, vl, sl
+        else:
+            side, v, speed = rs, vr, sr
+        f1 = min(speed / p.v_ref, 1.0)
+        r = side.rotation
+        d0, d1, d2 = r[2], r[5], r[8]  # tool axis: third column of R
+        nd = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if speed < p.min_speed or nd == 0.0:
+            f2 = 0.0
+        else:
+            cos = abs(v[0] * d0 + v[1] * d1 + v[2] * d2) / (speed * nd)
+            f2 = max(0.0, 1.0 - min(cos, 1.0))
+        diff, total = self._diff, self._total
+        diff.append(abs(sl - sr))
+        total.append(sl + sr)
+        f3 = min(sum(diff) / (sum(total) + EPS), 1.0)
         return f1, f2, f3
 
     def step(self, frame: KinematicsFrame) -> Features:

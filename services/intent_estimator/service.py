@@ -61,14 +61,22 @@ def main(settings: Settings, arm: str, impl: str, duration_s: float | None = Non
             node.extra.update(arm=arm, impl=impl, model_version=state.estimator.model_version,
                               model_swaps=state.swaps, models_rejected=state.rejected)
 
+        last: list[Intent] = []
+        estimated = [0]
+
         def on_features(features: Features) -> Intent | None:
             if features.arm != arm:
                 node.drop("wrong_arm")
                 return None
             intent = state.estimator.step(features)
-            node.extra.update(label=LABELS[intent.label], confidence=round(intent.confidence, 3),
-                              features=node.extra.get("features", 0) + 1)
+            last[:] = [intent]
+            estimated[0] += 1
             return intent
+
+        def report() -> None:  # once a stats period, not per sample
+            if last:
+                node.extra.update(label=LABELS[last[0].label], confidence=round(last[0].confidence, 3))
+            node.extra["features"] = estimated[0]
 
         def on_model(update: ModelUpdate) -> None:
             before = state.rejected
@@ -100,6 +108,7 @@ def main(settings: Settings, arm: str, impl: str, duration_s: float | None = Non
 
         ask()
         node.every(0.3, ask)
+        node.before_stats(report)
         note()
         node.subscribe(keys.features(ns, arm), Features, on_features, keys.intent(ns, arm, impl))
         node.spin(duration_s)

@@ -55,7 +55,7 @@ class RampParams:
         )
 
 
-@dataclass
+@dataclass(slots=True)
 class _Arm:
     msf: float
     seq: int = -1
@@ -66,13 +66,16 @@ class _Arm:
     history: deque = field(default_factory=lambda: deque(maxlen=HISTORY))
 
     def msf_at(self, seq: int) -> float | None:
-        for s, m in reversed(self.history):
+        h = self.history
+        if h and h[-1][0] <= seq:  # the usual case: the newest entry
+            return h[-1][1]
+        for s, m in reversed(h):
             if s <= seq:
                 return m
         return None
 
 
-@dataclass
+@dataclass(slots=True)
 class Output:
     seq: int
     stamp_ns: int
@@ -115,7 +118,8 @@ class MsfArbiter:
         if state.stamp_ns is not None and seq <= state.seq:
             self.rejected += 1  # duplicate or out of order: ramps only move forward
             return None
-        if not self._fresh(state, now_ns):
+        stale_ns = self._stale_ns
+        if state.seen_ns is None or now_ns - state.seen_ns > stale_ns:  # not fresh
             # an arm coming back after going stale restarts from what was applied before
             # this seq (not above it, and not from another arm's update of the same seq)
             applied = self._base[2] if self._base[0] == seq else self.msf
@@ -125,23 +129,26 @@ class MsfArbiter:
             dt = p.nominal_dt_s
         else:
             dt = min(max((stamp_ns - state.stamp_ns) * 1e-9, 0.0), p.dt_max_s)
-        c = min(max(confidence, 0.0), 1.0)
-        step = (p.w_min + c * (p.w_max - p.w_min)) * dt
-        if label == COARSE:
-            state.msf = self._clamp(state.msf + step)
-        elif label == FINE:
-            state.msf = self._clamp(state.msf - step)
+        if label != NEUTRAL:
+            c = min(max(confidence, 0.0), 1.0)
+            step = (p.w_min + c * (p.w_max - p.w_min)) * dt
+            msf = state.msf + step if label == COARSE else state.msf - step
+            state.msf = min(max(msf, p.msf_min), p.msf_max)
         state.seq, state.stamp_ns, state.seen_ns = seq, stamp_ns, now_ns
         state.history.append((seq, state.msf))
-        for name, other in self.arms.items():
-            if name != arm and other.seq < seq and self._fresh(other, now_ns):
+        for other in self.arms.values():
+            if other is not state and other.seq < seq and other.seen_ns is not None and now_ns - other.seen_ns <= stale_ns:
                 return None  # a fresh arm has not reached this seq yet
         return self._emit(seq, stamp_ns, now_ns)
 
     def _emit(self, seq: int, stamp_ns: int, now_ns: int) -> Output:
         p = self.params
-        at = [a.msf_at(seq) for a in self.arms.values() if self._fresh(a, now_ns)]
-        target = max(m for m in at if m is not None)
+        stale_ns = self._stale_ns
+        left, right = self.arms["left"].msf_at(seq), self.arms["right"].msf_at(seq)
+        target = None
+        for a, m in ((self.arms["left"], left), (self.arms["right"], right)):
+            if m is not None and a.seen_ns is not None and now_ns - a.seen_ns <= stale_ns:
+                target = m if target is None else max(target, m)
         if seq != self._base[0]:
             self._base = (seq, self._out_stamp_ns, self.msf)
         _, prev_stamp_ns, prev_msf = self._base
@@ -150,9 +157,8 @@ class MsfArbiter:
         else:
             dt = min(max((stamp_ns - prev_stamp_ns) * 1e-9, 0.0), p.dt_max_s)
         limit = p.rate_limit * dt
-        self.msf = self._clamp(prev_msf + min(max(target - prev_msf, -limit), limit))
+        self.msf = min(max(prev_msf + min(max(target - prev_msf, -limit), limit), p.msf_min), p.msf_max)
         self._out_stamp_ns, self._out_seen_ns = stamp_ns, now_ns
-        left, right = self.arms["left"].msf_at(seq), self.arms["right"].msf_at(seq)
         return Output(seq, stamp_ns, self.msf, self.arms["left"].msf if left is None else left,
                       self.arms["right"].msf if right is None else right, False)
 
