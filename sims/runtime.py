@@ -17,6 +17,7 @@ consumer never stalls the publisher. Timers and ``call_soon`` run on the worker.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import os
@@ -382,6 +383,10 @@ class Node:
     def serve_until(self, deadline_ns: float) -> None:
         """Run queued handlers and due timers until ``deadline_ns`` (wall clock) or stop."""
         if self._due is None:
+            # what exists once the node is wired (modules, models, Zenoh objects) lives as
+            # long as the process: out of the cyclic collector's sight, a full collection
+            # costs microseconds, not the ~13 ms it takes here at 40,000 objects
+            gc.freeze()
             now = time.monotonic()
             self._due = [now + p for p, _ in self._timers] + [now]
             self._timers.append((self.settings.stats_period_s, self._publish_stats))

@@ -71,8 +71,10 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
 
     console.print("offline throughput ...")
     frames = offline.frames()
-    fps = offline.fps(frames)
-    naive = offline.fps(frames, naive=True, runs=3, limit=600)
+    # alternated, so that both see the same machine (its speed drifts during a run)
+    pairs = [(offline.fps(frames, runs=1), offline.fps(frames, naive=True, runs=1, limit=600)) for _ in range(5)]
+    fps = statistics.median(p for p, _ in pairs)
+    naive = statistics.median(n for _, n in pairs)
     result["offline"] = {"fps": round(fps), "naive_fps": round(naive), "ratio": round(fps / naive, 1),
                          "frames": len(frames)}
 
