@@ -44,7 +44,7 @@ Handler = Callable[[Any], BaseModel | None]
 
 # Python handlers run on Zenoh's receive threads and serialise on the interpreter lock
 # anyway: a second receive worker only adds lock hand-offs (measured: in one process at
-# 1 kHz, p99 4.5 to 19 ms with one against 9 to 50 ms with two). A ZENOH_RUNTIME given
+# 1 kHz, p99 3.5 to 19 ms with one against 9.5 to 50 ms with two). A ZENOH_RUNTIME given
 # in the environment wins.
 ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}
