@@ -84,7 +84,9 @@ class Bench:
     def run(self, session: zenoh.Session, in_key: str, out_key: str, ready, seconds: float,  # noqa: ANN001
             cpu_pids: dict[str, int] | None = None) -> Result:
         got: list[tuple[int, bytes]] = []
-        session.declare_subscriber(out_key, lambda s: got.append((time.time_ns(), s.payload.to_bytes())))
+        # stamped on Zenoh's own thread, the moment the scale arrives (no Python hand-off)
+        session.declare_subscriber(out_key, zenoh.handlers.Callback(
+            lambda s: got.append((time.time_ns(), s.payload.to_bytes())), indirect=False))
         pub = session.declare_publisher(in_key, express=True)
         end = time.monotonic() + 60
         while not ready(session):
