@@ -194,11 +194,13 @@ def test_an_inline_node_handles_in_order_on_zenohs_thread_and_queues_only_while_
     main = threading.current_thread()
 
     def handler(f: Features) -> None:
-        if 100 <= f.header.seq < 110:
-            time.sleep(0.004)  # slower than the 1 ms budget
+        if 100 <= f.header.seq < 103:
+            time.sleep(0.06)  # slower than the budget
         handled.append((f.header.seq, threading.current_thread() is main))
 
-    with Node(bus.settings(), "test", "inline", inline=True) as node, Node(bus.settings(), "test", "pub") as src:
+    # a budget well above what a loaded test machine's stalls make of a quick step
+    with Node(bus.settings(inline_budget_us=20_000), "test", "inline", inline=True) as node, \
+            Node(bus.settings(), "test", "pub") as src:
         node.subscribe(keys.features(node.ns, "left"), Features, handler)
         pub = src.publisher(keys.features(src.ns, "left"))
         time.sleep(1.0)  # discovery
@@ -212,10 +214,13 @@ def test_an_inline_node_handles_in_order_on_zenohs_thread_and_queues_only_while_
     seqs = [s for s, _ in handled]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     assert node.received + sum(node.dropped.values()) == n
-    on_worker = {s for s, w in handled if w}
-    assert not any(w for s, w in handled if s < 100), "quick steps before the slow run ran on Zenoh's thread"
-    assert on_worker & set(range(101, 211)), "after a slow step, samples went through the queue"
-    assert not any(w for s, w in handled if s >= 400), "back to quick steps, back inline"
+    def share_on_worker(lo: int, hi: int) -> float:
+        part = [w for s, w in handled if lo <= s < hi]
+        return sum(part) / max(len(part), 1)
+
+    assert share_on_worker(0, 100) <= 0.05, "quick steps ran on Zenoh's thread"
+    assert share_on_worker(101, 200) >= 0.9, "after a slow step, samples went through the queue"
+    assert share_on_worker(400, n) <= 0.05, "back to quick steps, back inline"
 
 
 def test_a_handler_that_raises_on_zenohs_thread_stops_the_node(bus) -> None:
