@@ -5,14 +5,15 @@ A service is a :class:`Node` plus handlers: ``handler(message) -> message | None
 what a handler returns is published. One lock guards the handlers, so a service's
 pure core is never entered from two threads at once.
 
-Where a handler runs, for a node made with ``inline=True``: a sample is handled at once on the Zenoh thread that delivered
-it (no thread hand-off: the floor's path) while the node is keeping up, that is while
-nothing is queued, no other handler is running and the handler's recent steps were
-quick (under ``inline_budget_us``). Otherwise it goes to the bounded queue and the
-worker thread handles it in order; a full queue drops the newest payload and counts it
-(``queue_full``). So a slow handler never back-pressures Zenoh: after one slow step,
-its samples queue (and drop, counted) instead of holding Zenoh's thread, and a slow
-consumer never stalls the publisher. Timers and ``call_soon`` run on the worker.
+Where a handler runs, for a node made with ``inline=True``: a sample is handled at once
+on the Zenoh thread that delivered it (no thread hand-off: the floor's path) while the
+node keeps up, that is while nothing is queued, no other handler is running and the
+handler's recent steps were quick (under ``inline_budget_us``). Otherwise it goes to
+the bounded queue and the worker thread handles it in order; a full queue drops the
+newest payload and counts it (``queue_full``). So a slow handler never back-pressures
+Zenoh: after one slow step, its samples queue (and drop, counted) instead of holding
+Zenoh's thread, and a slow consumer never stalls the publisher. Without ``inline``,
+every sample takes the queue. Timers and ``call_soon`` always run on the worker.
 """
 
 from __future__ import annotations
