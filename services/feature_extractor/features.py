@@ -91,8 +91,7 @@ class FeatureExtractor:
         self._total: deque[float] = deque(maxlen=n)
 
     def update(self, frame: KinematicsFrame) -> tuple[float, float, float]:
-        # both arms' speeds for f3; this arm's velocity and tool axis for f1, f2.
-        # (speed_feature and alignment_feature, written out: this runs per frame per arm)
+        # both arms' speeds for f3; this arm's velocity and tool axis for f1, f2
         p = self.params
         left, right = frame.left, frame.right
         ls, rs = (left.leader, right.leader) if self._leader else (left.follower, right.follower)
@@ -105,15 +104,8 @@ class FeatureExtractor:
             side, v, speed = ls, vl, sl
         else:
             side, v, speed = rs, vr, sr
-        f1 = min(speed / p.v_ref, 1.0)
-        r = side.rotation
-        d0, d1, d2 = r[2], r[5], r[8]  # tool axis: third column of R
-        nd = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        if speed < p.min_speed or nd == 0.0:
-            f2 = 0.0
-        else:
-            cos = abs(v[0] * d0 + v[1] * d1 + v[2] * d2) / (speed * nd)
-            f2 = max(0.0, 1.0 - min(cos, 1.0))
+        f1 = min(speed / p.v_ref, 1.0)  # speed_feature, with the speed already at hand
+        f2 = alignment_feature(v, tool_axis(side.rotation), p.min_speed)
         diff, total = self._diff, self._total
         diff.append(abs(sl - sr))
         total.append(sl + sr)

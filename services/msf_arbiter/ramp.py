@@ -106,6 +106,7 @@ class MsfArbiter:
         return min(max(x, p.msf_min), p.msf_max)
 
     def _fresh(self, arm: _Arm, now_ns: int) -> bool:
+        # (written out in update and _emit, which run per intent)
         return arm.seen_ns is not None and now_ns - arm.seen_ns <= self._stale_ns
 
     def update(self, arm: str, seq: int, stamp_ns: int, label: int, confidence: float, now_ns: int) -> Output | None:
