@@ -25,7 +25,7 @@ from sims.runtime import Node, install_signal_handlers, instance_name
 
 # what a row shows of a service's stats extras, in this order
 SHOWN_EXTRA = ("arm", "impl", "label", "confidence", "msf", "msf_left", "msf_right", "failsafe", "seq",
-               "written", "estimator", "model_version")
+               "written", "estimator", "model_version", "queued")
 
 
 @dataclass
