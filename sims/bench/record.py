@@ -29,11 +29,10 @@ import zenoh
 from bridge_dvrk.sim import SimSurgeon
 from sims import keys
 from sims.codec import encode
-from sims.config import load_settings
+from sims.config import Settings, load_settings
 from sims.messages import Features, Scale, Stats
 from sims.recording import RecordingReader
-from sims.runtime import Node
-from tests.conftest import free_port
+from sims.runtime import Node, free_port
 
 RATE_HZ = 1000
 
@@ -57,6 +56,20 @@ def _stop(p: subprocess.Popen) -> str:
     return (err or "").strip().splitlines()[-1] if (err or "").strip() else ""
 
 
+def _private_bus() -> tuple[str, str, Settings]:
+    endpoint, ns = f"tcp/127.0.0.1:{free_port()}", f"bench{uuid.uuid4().hex[:6]}"
+    return endpoint, ns, load_settings(namespace=ns, zenoh={"connect": [endpoint]})
+
+
+def _start_recorder(node: Node, out: Path, endpoint: str, ns: str, seen: dict[str, Stats]) -> subprocess.Popen:
+    """``sims record`` on the bus, once its stats show it is up; ``seen`` keeps every
+    service's latest stats."""
+    node.subscribe(keys.stats_all(ns), Stats, lambda s: seen.__setitem__(f"{s.service}/{s.instance}", s))
+    rec = _start(["record", str(out)], endpoint, ns)
+    _wait_service(node, seen, "recorder")
+    return rec
+
+
 def _file_counts(path: Path) -> Counter[str]:
     reader = RecordingReader(path)
     for _ in reader.messages(decode=False):
@@ -65,14 +78,11 @@ def _file_counts(path: Path) -> Counter[str]:
 
 
 def synthetic(seconds: float, tmp: Path) -> dict:
-    endpoint, ns = f"tcp/127.0.0.1:{free_port()}", f"bench{uuid.uuid4().hex[:6]}"
-    settings = load_settings(namespace=ns, zenoh={"connect": [endpoint]})
+    endpoint, ns, settings = _private_bus()
     out = tmp / "synthetic.mcap"
     seen: dict[str, Stats] = {}
     with Node(settings, "bench", "publisher") as node:
-        node.subscribe(keys.stats_all(ns), Stats, lambda s: seen.__setitem__(f"{s.service}/{s.instance}", s))
-        rec = _start(["record", str(out)], endpoint, ns)
-        _wait_service(node, seen, "recorder")
+        rec = _start_recorder(node, out, endpoint, ns, seen)
         node.serve_until(time.time_ns() + 300_000_000)
         ks = [keys.kinematics(ns), keys.msf(ns), keys.features(ns, "left"), keys.features(ns, "right")]
         assert node.session is not None
@@ -111,14 +121,11 @@ def synthetic(seconds: float, tmp: Path) -> dict:
 
 
 def pipeline(seconds: float, tmp: Path) -> dict:
-    endpoint, ns = f"tcp/127.0.0.1:{free_port()}", f"bench{uuid.uuid4().hex[:6]}"
-    settings = load_settings(namespace=ns, zenoh={"connect": [endpoint]})
+    endpoint, ns, settings = _private_bus()
     out = tmp / "pipeline.mcap"
     seen: dict[str, Stats] = {}
     with Node(settings, "bench", "watch") as node:
-        node.subscribe(keys.stats_all(ns), Stats, lambda s: seen.__setitem__(f"{s.service}/{s.instance}", s))
-        rec = _start(["record", str(out)], endpoint, ns)
-        _wait_service(node, seen, "recorder")
+        rec = _start_recorder(node, out, endpoint, ns, seen)
         up = _start(["up", "--rate-hz", str(RATE_HZ), "--no-trainer", "--duration", str(seconds)], endpoint, ns)
         up.wait(timeout=seconds + 60)
         node.serve_until(time.time_ns() + 1_500_000_000)  # the services' last stats

@@ -80,7 +80,17 @@ class OperatorSection(_Model):
         return v
 
 
-class PegTransferSection(_Model):
+class _TaskSection(_Model):
+    """What every task has: how close a grasp and a way-point must be, how long a
+    grasp and a release take."""
+
+    grasp_tolerance: float = Field(gt=0)
+    waypoint_tolerance: float = Field(gt=0)
+    grasp_s: float = Field(ge=0)
+    release_s: float = Field(ge=0)
+
+
+class PegTransferSection(_TaskSection):
     objects: int = Field(ge=1, le=6)
     peg_height: float = Field(gt=0)
     peg_radius: float = Field(gt=0)
@@ -90,23 +100,15 @@ class PegTransferSection(_Model):
     peg_spacing: float = Field(gt=0)
     board_half_width: float = Field(gt=0)
     handover_gap: float = Field(gt=0)
-    grasp_tolerance: float = Field(gt=0)
-    waypoint_tolerance: float = Field(gt=0)
-    grasp_s: float = Field(ge=0)
-    release_s: float = Field(ge=0)
 
 
-class KnotTyingSection(_Model):
+class KnotTyingSection(_TaskSection):
     throws: tuple[int, ...] = Field(min_length=1)
     wrap_radius: float = Field(gt=0)
     wrap_points: int = Field(ge=3)
     tail_position: tuple[float, float, float]
     pull_apart: float = Field(gt=0)
     lay_tolerance: float = Field(gt=0)
-    grasp_tolerance: float = Field(gt=0)
-    waypoint_tolerance: float = Field(gt=0)
-    grasp_s: float = Field(ge=0)
-    release_s: float = Field(ge=0)
 
     @field_validator("throws")
     @classmethod
@@ -116,17 +118,13 @@ class KnotTyingSection(_Model):
         return v
 
 
-class SuturingSection(_Model):
+class SuturingSection(_TaskSection):
     stitches: int = Field(ge=1, le=6)
     bite: float = Field(gt=0)
     spacing: float = Field(gt=0)
     entry_tolerance: float = Field(gt=0)
     needle_height: float = Field(gt=0)
     pull_length: float = Field(gt=0)
-    grasp_tolerance: float = Field(gt=0)
-    waypoint_tolerance: float = Field(gt=0)
-    grasp_s: float = Field(ge=0)
-    release_s: float = Field(ge=0)
     drive_s: float = Field(ge=0)
 
 
