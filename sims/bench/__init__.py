@@ -6,7 +6,9 @@ printed as one table and written to ``bench.json``.
 - live: frame stamp (set at publication) to scale received, p50/p99/max, sent and
   received, at 60 Hz, 100 Hz and 1 kHz two-arm input, the services as processes and
   composed in one process, each beside a bare relay chain of the same number of Zenoh
-  hops (the floor); the first 2 s of each run (discovery, warm-up) are excluded;
+  hops (the floor) and bare relays in the pipeline's own shape (the shaped floor: five,
+  fan-out and join included); the first 2 s of each run (discovery, warm-up) are
+  excluded;
 - cpu: percent of one core and RSS per service at 60 Hz and 1 kHz;
 - trainer: refit time on 10 minutes of 60 Hz data, and the estimator's latency with
   and without a refit running beside it.
@@ -82,12 +84,13 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
     port = 18100
     for mode in MODES:
         for rate in rates:
-            pipes, floors = [], []
+            pipes, floors, shaped = [], [], []
             for k in range(runs):
                 console.print(f"live {mode} {rate:g} Hz, run {k + 1}/{runs} ...")
                 floors.append(live.floor(mode, rate, SECONDS[rate], port))
                 pipes.append(live.pipeline(mode, rate, SECONDS[rate], port + 1))
-                port += 2
+                shaped.append(live.floor(mode, rate, SECONDS[rate], port + 2, topology="pipeline"))
+                port += 3
             med = lambda rs, q: statistics.median(_pct(r.latency_us, q) for r in rs)  # noqa: E731
             entry = {
                 "rate_hz": rate, "mode": mode,
@@ -96,11 +99,15 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                 "sent": sum(r.sent for r in pipes), "received": sum(r.received for r in pipes),
                 "floor_p50_us": round(med(floors, 0.5)), "floor_p99_us": round(med(floors, 0.99)),
                 "floor_sent": sum(r.sent for r in floors), "floor_received": sum(r.received for r in floors),
+                "shaped_floor_p50_us": round(med(shaped, 0.5)), "shaped_floor_p99_us": round(med(shaped, 0.99)),
+                "shaped_floor_sent": sum(r.sent for r in shaped),
+                "shaped_floor_received": sum(r.received for r in shaped),
             }
             entry["p99_ratio"] = round(entry["p99_us"] / entry["floor_p99_us"], 2)
+            entry["p99_ratio_shaped"] = round(entry["p99_us"] / entry["shaped_floor_p99_us"], 2)
             result["live"].append(entry)
             if rate in (60.0, 1000.0):
-                for rs in (pipes, floors):  # the services, then the floor's bare relays, same run
+                for rs in (pipes, floors, shaped):  # the services, then the floors' relays, same run
                     result["cpu"] += _cpu_medians(rs, mode, rate)
     if trainer:
         from sims.bench import trainer as tr
@@ -123,13 +130,16 @@ def render(result: dict) -> Table:
     t.add_column("measured", justify="right")
     t.add_column("floor / baseline", justify="right")
     t.add_column("ratio", justify="right")
+    t.add_column("shaped floor", justify="right")
+    t.add_column("ratio", justify="right")
     o = result["offline"]
     t.add_row("offline pipeline, frames/s", f"{o['fps']:,}", f"naive {o['naive_fps']:,}", f"{o['ratio']}x")
     for e in result["live"]:
         lost = e["sent"] - e["received"]
         t.add_row(f"live {e['rate_hz']:g} Hz {e['mode']}, p50 / p99 / max us",
                   f"{e['p50_us']} / {e['p99_us']} / {e['max_us']}  (lost {lost} of {e['sent']})",
-                  f"{e['floor_p50_us']} / {e['floor_p99_us']}", f"p99 {e['p99_ratio']}x")
+                  f"{e['floor_p50_us']} / {e['floor_p99_us']}", f"p99 {e['p99_ratio']}x",
+                  f"{e['shaped_floor_p50_us']} / {e['shaped_floor_p99_us']}", f"p99 {e['p99_ratio_shaped']}x")
     for c in result["cpu"]:
         t.add_row(f"cpu {c['service']} ({c['mode']}) at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}% , {c['rss_mb']} MB", "", "")
     if "trainer" in result:

@@ -4,7 +4,10 @@ number of Zenoh hops. Both measured here, in one run, on one machine's clock.
 The bench process is the source (frames of the simulated dVRK, stamped when published)
 and the sink (the time a scale arrives, before anything else is done with it); between
 them run the real services (as processes, or composed in one process) or the relays.
-Hops either way: source -> extractor -> estimator -> arbiter -> sink, 4.
+Hops either way: source -> extractor -> estimator -> arbiter -> sink, 4. Two floors:
+the chain (4 hops in a line, 3 relays) and the pipeline's own shape (5 relays: per arm
+two, then a join of both arms, as the arbiter), which also costs what the pipeline's
+fan-out and join cost in Zenoh: 5 processes on the machine, the later of two arms.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import zenoh
 
 from bridge_dvrk.sim import SimSurgeon
 from sims import keys
+from sims.bench import relay
 from sims.codec import decode, encode
 from sims.config import load_settings
 from sims.messages import Header, KinematicsFrame, Scale
@@ -165,22 +169,37 @@ def pipeline(mode: str, rate_hz: float, seconds: float, port: int) -> Result:
     return r
 
 
-def floor(mode: str, rate_hz: float, seconds: float, port: int) -> Result:
+def _edges(topology: str, port: int) -> tuple[str, str, list[list[str]]]:
+    """The floor's input and output keys and its relays' edges, one list per service.
+
+    ``chain``: HOPS hops in a line. ``pipeline``: the pipeline's own shape, one relay
+    where it has a service: the frame to each arm's relay, each on to a second, and a
+    join that waits for both arms' n-th sample, as the arbiter does.
+    """
+    k = lambda name: f"bench{port}/{name}"  # noqa: E731
+    if topology == "chain":
+        hops = [k(f"hop{i}") for i in range(HOPS)]
+        return hops[0], hops[-1], [[e] for e in relay.chain(hops)]
+    arms = [[f"{k('frame')}>{k(a + '1')}"] for a in "lr"] + [[f"{k(a + '1')}>{k(a + '2')}"] for a in "lr"]
+    return k("frame"), k("out"), [*arms, [f"{k('l2')}+{k('r2')}>{k('out')}"]]
+
+
+def floor(mode: str, rate_hz: float, seconds: float, port: int, topology: str = "chain") -> Result:
     b = Bench(port, rate_hz)
-    chain = [f"bench{port}/hop{i}" for i in range(HOPS)]
-    relay = [sys.executable, "-m", "sims.bench.relay", b.endpoint]
+    key_in, key_out, services = _edges(topology, port)
+    argv = [sys.executable, "-m", "sims.bench.relay", b.endpoint]
+    label = "bare relay" if topology == "chain" else "pipeline-shaped relay"
     try:
         with zenoh.open(zenoh_config(b.settings)) as session:
             if mode == "processes":
-                pids = {f"bare relay {i + 1} (floor)": b.spawn([*relay, a, c]).pid
-                        for i, (a, c) in enumerate(zip(chain, chain[1:]))}
+                pids = {f"{label} {i + 1} (floor)": b.spawn([*argv, *edges]).pid for i, edges in enumerate(services)}
             else:
-                pids = {"bare relays, one process (floor)": b.spawn([*relay, *chain]).pid}
+                pids = {f"{label}s, one process (floor)": b.spawn([*argv, *sum(services, [])]).pid}
 
             def ready(s: zenoh.Session) -> bool:
-                return len(list(s.liveliness().get(f"bench{port}/*/alive", timeout=1.0))) >= HOPS - 1
+                return len(list(s.liveliness().get(f"bench{port}/*/alive", timeout=1.0))) >= len(services)
 
-            r = b.run(session, chain[0], chain[-1], ready, seconds, pids)
+            r = b.run(session, key_in, key_out, ready, seconds, pids)
     finally:
         b.stop()
     r.mode = mode

@@ -1,6 +1,11 @@
-"""A bare relay: what arrives on IN is put on OUT from Zenoh's callback, untouched.
-A chain of these is the floor the pipeline's latency is measured against: the same
-number of Zenoh hops, no decoding, no work."""
+"""Bare relays: what arrives is put on again from Zenoh's callback, untouched. The
+floors the pipeline's latency is measured against are built from these: Zenoh hops
+with no decoding and no work.
+
+An edge ``IN>OUT`` relays every sample. A join ``IN1+IN2>OUT`` waits, as the arbiter
+does for the two arms, until both inputs have delivered their n-th sample and then puts
+the one that completed the pair; it counts, it does not look inside.
+"""
 
 from __future__ import annotations
 
@@ -16,19 +21,52 @@ def relay(session: zenoh.Session, key_in: str, key_out: str):  # noqa: ANN201
     return pub, session.declare_subscriber(key_in, zenoh.handlers.Callback(lambda s: pub.put(s.payload), indirect=False))
 
 
+def join(session: zenoh.Session, keys_in: list[str], key_out: str):  # noqa: ANN201
+    pub = session.declare_publisher(key_out, express=True)
+    counts = [0] * len(keys_in)
+    lock = threading.Lock()  # the inputs may arrive on different Zenoh threads
+
+    def on(i: int, s: zenoh.Sample) -> None:
+        with lock:
+            before = min(counts)
+            counts[i] += 1
+            if min(counts) > before:
+                pub.put(s.payload)
+
+    subs = [session.declare_subscriber(k, zenoh.handlers.Callback(lambda s, i=i: on(i, s), indirect=False))
+            for i, k in enumerate(keys_in)]
+    return pub, subs
+
+
+def parse(edge: str) -> tuple[list[str], str]:
+    """``"a>b"`` -> (["a"], "b"); ``"a+b>c"`` -> (["a", "b"], "c")."""
+    ins, sep, out = edge.partition(">")
+    if not sep or not out or not ins:
+        raise ValueError(f"not an edge IN>OUT or IN1+IN2>OUT: {edge!r}")
+    return ins.split("+"), out
+
+
+def chain(keys: list[str]) -> list[str]:
+    """The edges of a chain K0 -> K1 -> K2 ..."""
+    return [f"{a}>{b}" for a, b in zip(keys, keys[1:])]
+
+
 def main(argv: list[str]) -> None:
-    """``relay ENDPOINT K0 K1 [K2 ...]``: relays K0 -> K1 -> K2 ... on one session."""
+    """``relay ENDPOINT EDGE [EDGE ...]``: every edge on one session; a liveliness token
+    ``OUT/alive`` for each, once it is declared."""
     from sims.config import load_settings
     from sims.runtime import zenoh_config
 
-    endpoint, *chain = argv
+    endpoint, *edges = argv
     settings = load_settings(zenoh={"connect": [endpoint]})
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with zenoh.open(zenoh_config(settings)) as session:
-        _keep = [relay(session, a, b) for a, b in zip(chain, chain[1:])]
-        _tokens = [session.liveliness().declare_token(f"{b}/alive") for b in chain[1:]]
+        keep, tokens = [], []
+        for ins, out in map(parse, edges):
+            keep.append(relay(session, ins[0], out) if len(ins) == 1 else join(session, ins, out))
+            tokens.append(session.liveliness().declare_token(f"{out}/alive"))
         stop.wait()
 
 
