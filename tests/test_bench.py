@@ -67,3 +67,10 @@ def test_pipeline_measurement_counts_every_scale() -> None:
     r = live.pipeline("in_process", 100.0, 1.0, free_port())
     assert r.sent == 100 and r.received == r.sent
     assert 0 < min(r.latency_us) and max(r.latency_us) < 1e6
+
+
+def test_subscriber_cost_measures_each_kind() -> None:
+    r = live.subscriber_cost(60.0, 1.0, free_port())
+    assert r.received == r.sent == 60  # the relay among them put every frame on
+    assert {c["service"] for c in r.cpu} == set(live.SUBSCRIBERS)
+    assert all(c["cpu_pct"] >= 0 and c["rss_mb"] > 0 for c in r.cpu)

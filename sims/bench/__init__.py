@@ -10,6 +10,8 @@ printed as one table and written to ``bench.json``.
   fan-out and join included); the first 2 s of each run (discovery, warm-up) are
   excluded;
 - cpu: percent of one core and RSS per service at 60 Hz and 1 kHz;
+- subscriber_cpu: what one Zenoh subscriber costs at 60 Hz with no work at all (no
+  Python; an empty callback; a bare relay), the scale for the per-service CPU;
 - trainer: refit time on 10 minutes of 60 Hz data, and the estimator's latency with
   and without a refit running beside it.
 
@@ -109,6 +111,10 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
             if rate in (60.0, 1000.0):
                 for rs in (pipes, floors, shaped):  # the services, then the floors' relays, same run
                     result["cpu"] += _cpu_medians(rs, mode, rate)
+    console.print("what one subscriber costs ...")
+    subs = [live.subscriber_cost(60.0, SECONDS[60.0], port + k) for k in range(runs)]
+    port += runs
+    result["subscriber_cpu"] = _cpu_medians(subs, "processes", 60.0)
     if trainer:
         from sims.bench import trainer as tr
 
@@ -142,6 +148,8 @@ def render(result: dict) -> Table:
                   f"{e['shaped_floor_p50_us']} / {e['shaped_floor_p99_us']}", f"p99 {e['p99_ratio_shaped']}x")
     for c in result["cpu"]:
         t.add_row(f"cpu {c['service']} ({c['mode']}) at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}% , {c['rss_mb']} MB", "", "")
+    for c in result.get("subscriber_cpu", []):
+        t.add_row(f"cpu of one subscriber, {c['service']}, at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}%", "", "")
     if "trainer" in result:
         r = result["trainer"]["refit"]
         t.add_row("refit, 10 min at 60 Hz", f"{r['trainer_refit_s']:.2f} s (all data {r['fit_all_s']:.2f} s)", "", "")

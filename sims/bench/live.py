@@ -204,3 +204,30 @@ def floor(mode: str, rate_hz: float, seconds: float, port: int, topology: str = 
         b.stop()
     r.mode = mode
     return r
+
+
+SUBSCRIBERS = {  # what one subscriber costs, from no Python at all to a bare relay
+    "receive only (Zenoh ring channel, no Python)": ".ring",
+    "receive, an empty Python callback": ".noop",
+    "receive and put on (a bare relay)": "out",
+}
+
+
+def subscriber_cost(rate_hz: float, seconds: float, port: int) -> Result:
+    """The three of SUBSCRIBERS, each its own process, on the same frames at once."""
+    b = Bench(port, rate_hz)
+    frame, out = f"bench{port}/frame", f"bench{port}/out"
+    argv = [sys.executable, "-m", "sims.bench.relay", b.endpoint]
+    try:
+        with zenoh.open(zenoh_config(b.settings)) as session:
+            pids = {name: b.spawn([*argv, f"{frame}>{kind if kind.startswith('.') else out}"]).pid
+                    for name, kind in SUBSCRIBERS.items()}
+
+            def ready(s: zenoh.Session) -> bool:
+                return len(list(s.liveliness().get(f"bench{port}/**/alive", timeout=1.0))) >= len(SUBSCRIBERS)
+
+            r = b.run(session, frame, out, ready, seconds, pids)
+    finally:
+        b.stop()
+    r.mode = "processes"
+    return r

@@ -5,6 +5,10 @@ with no decoding and no work.
 An edge ``IN>OUT`` relays every sample. A join ``IN1+IN2>OUT`` waits, as the arbiter
 does for the two arms, until both inputs have delivered their n-th sample and then puts
 the one that completed the pair; it counts, it does not look inside.
+
+Two ends that put nothing, to see what a subscriber costs before any work: ``IN>.ring``
+takes samples into Zenoh's ring channel and no Python runs; ``IN>.noop`` runs an empty
+Python callback on Zenoh's thread.
 """
 
 from __future__ import annotations
@@ -38,6 +42,14 @@ def join(session: zenoh.Session, keys_in: list[str], key_out: str):  # noqa: ANN
     return pub, subs
 
 
+def end(session: zenoh.Session, key_in: str, kind: str):  # noqa: ANN201
+    if kind == ".ring":
+        return session.declare_subscriber(key_in, zenoh.handlers.RingChannel(1))
+    if kind == ".noop":
+        return session.declare_subscriber(key_in, zenoh.handlers.Callback(lambda s: None, indirect=False))
+    raise ValueError(f"not an end: {kind!r} (.ring or .noop)")
+
+
 def parse(edge: str) -> tuple[list[str], str]:
     """``"a>b"`` -> (["a"], "b"); ``"a+b>c"`` -> (["a", "b"], "c")."""
     ins, sep, out = edge.partition(">")
@@ -65,8 +77,12 @@ def main(argv: list[str]) -> None:
     with zenoh.open(zenoh_config(settings)) as session:
         keep, tokens = [], []
         for ins, out in map(parse, edges):
-            keep.append(relay(session, ins[0], out) if len(ins) == 1 else join(session, ins, out))
-            tokens.append(session.liveliness().declare_token(f"{out}/alive"))
+            if out.startswith("."):
+                keep.append(end(session, ins[0], out))
+                tokens.append(session.liveliness().declare_token(f"{ins[0]}/{out[1:]}/alive"))
+            else:
+                keep.append(relay(session, ins[0], out) if len(ins) == 1 else join(session, ins, out))
+                tokens.append(session.liveliness().declare_token(f"{out}/alive"))
         stop.wait()
 
 
