@@ -70,7 +70,7 @@ def machine() -> dict:
 def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: bool = True) -> dict:
     from sims.bench import live, offline
 
-    console = Console(stderr=True, width=150)
+    console = Console(stderr=True, width=170)
     result: dict = {"machine": machine(), "runs": runs, "warmup_s": live.WARMUP_S}
 
     console.print("offline throughput ...")
@@ -149,7 +149,7 @@ def render(result: dict) -> Table:
     for c in result["cpu"]:
         t.add_row(f"cpu {c['service']} ({c['mode']}) at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}% , {c['rss_mb']} MB", "", "")
     for c in result.get("subscriber_cpu", []):
-        t.add_row(f"cpu of one subscriber, {c['service']}, at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}%", "", "")
+        t.add_row(f"cpu {c['service']} at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}%", "", "")
     if "trainer" in result:
         r = result["trainer"]["refit"]
         t.add_row("refit, 10 min at 60 Hz", f"{r['trainer_refit_s']:.2f} s (all data {r['fit_all_s']:.2f} s)", "", "")

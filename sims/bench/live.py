@@ -188,7 +188,7 @@ def floor(mode: str, rate_hz: float, seconds: float, port: int, topology: str = 
     b = Bench(port, rate_hz)
     key_in, key_out, services = _edges(topology, port)
     argv = [sys.executable, "-m", "sims.bench.relay", b.endpoint]
-    label = "bare relay" if topology == "chain" else "pipeline-shaped relay"
+    label = "bare relay" if topology == "chain" else "shaped relay"
     try:
         with zenoh.open(zenoh_config(b.settings)) as session:
             if mode == "processes":
@@ -207,9 +207,9 @@ def floor(mode: str, rate_hz: float, seconds: float, port: int, topology: str = 
 
 
 SUBSCRIBERS = {  # what one subscriber costs, from no Python at all to a bare relay
-    "receive only (Zenoh ring channel, no Python)": ".ring",
-    "receive, an empty Python callback": ".noop",
-    "receive and put on (a bare relay)": "out",
+    "subscriber, no Python (ring channel)": ".ring",
+    "subscriber, empty Python callback": ".noop",
+    "subscriber and publisher (a bare relay)": "out",
 }
 
 
