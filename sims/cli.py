@@ -215,7 +215,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--condition", action="append", default=[], metavar="NAME=SETTINGS",
                    help="one more condition: a name and a settings file (repeatable)")
     p.add_argument("--no-plots", dest="plots", action="store_false", help="table and JSON only")
-    _common(p, zenoh=False)
+    p.add_argument("--live", action="store_true",
+                   help="run the SIMS conditions on the live services over Zenoh (composed in this process, "
+                        "in lockstep), not the pure classes")
+    _common(p)
     return parser
 
 
@@ -321,7 +324,7 @@ def dispatch(args: argparse.Namespace) -> int:
 
         return study_command(settings, args.out, args.study_config, participants=args.participants,
                              repetitions=args.repetitions, seed=args.seed, tasks=args.tasks,
-                             conditions=args.condition, plots=args.plots)
+                             conditions=args.condition, plots=args.plots, live=args.live)
     if args.command in ("record", "replay", "import", "topics", "top", "report"):
         return _tools(args, settings)
     raise AssertionError(args.command)

@@ -37,3 +37,7 @@ class InputError(SimsError):
 
 class ModelRejected(SimsError):
     """A model failed validation (shape, finite, ordered, distinct centres)."""
+
+
+class ServicesError(SimsError):
+    """Services this command drives did not come up, stopped, or did not answer in time."""

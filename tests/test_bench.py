@@ -34,7 +34,7 @@ def test_shaped_floor_has_the_pipelines_shape() -> None:
 
 def test_join_puts_once_both_inputs_have_delivered() -> None:
     port = free_port()
-    settings = load_settings(zenoh={"listen": [f"tcp/127.0.0.1:{port}"], "connect": []})
+    settings = load_settings(zenoh={"connect": [f"tcp/127.0.0.1:{port}"]})
     with zenoh.open(zenoh_config(settings)) as s:
         got: list[bytes] = []
         done = threading.Event()

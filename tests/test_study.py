@@ -206,3 +206,64 @@ def test_cli_bad_condition_is_a_one_line_error(tmp_path: Path, capsys) -> None:
     assert rc == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("sims: error:") and "\n" not in err
+
+
+# -- the SIMS condition on the live services (sims study --live) ----------------------------
+
+
+def _bus_settings(**overrides):  # noqa: ANN003, ANN202
+    from sims.runtime import free_port
+
+    port = free_port()  # a port of its own: no other test's services can answer
+    return load_settings(namespace="study", zenoh={"connect": [f"tcp/127.0.0.1:{port}"]}, **overrides)
+
+
+def test_live_trial_equals_the_pure_one(config) -> None:
+    settings = _bus_settings()
+    sims = runner.default_conditions(settings, config)[2]
+    task = build_task("knot_tying", config)
+    person = runner.participants(config)[0]
+    a, ta = runner.run_trial(task, person, sims, config, np.random.default_rng(5))
+    b, tb = runner.run_trial(task, person, sims, config, np.random.default_rng(5), live=True)
+    assert a.as_dict() == b.as_dict()
+    assert np.array_equal(ta.msf, tb.msf) and np.array_equal(ta.tips["right"], tb.tips["right"])
+    assert ta.msf.max() > ta.msf.min()  # the MSF moved: the services were doing something
+
+
+def test_live_trial_starts_from_the_failsafe_minimum(config) -> None:
+    # msf_init above msf_min: with no intent yet the live arbiter fails safe to msf_min,
+    # and the trial is the pure one started there
+    settings = _bus_settings(msf_init=0.3)
+    task = build_task("suturing", config)
+    person = runner.participants(config)[1]
+    live, tl = runner.run_trial(task, person, runner.Condition("SIMS", settings), config,
+                                np.random.default_rng(2), live=True)
+    at_min = runner.Condition("SIMS", load_settings(**{**settings.model_dump(), "msf_init": settings.msf_min}))
+    pure, tp = runner.run_trial(task, person, at_min, config, np.random.default_rng(2))
+    assert tl.msf[0] == settings.msf_min and np.array_equal(tl.msf, tp.msf)
+    assert live.as_dict() == pure.as_dict()
+
+
+def test_live_services_that_do_not_come_up_are_one_clear_error(config) -> None:
+    from sims.errors import ServicesError
+    from sims.study.live import LiveServices
+
+    # an estimator that does not exist: the composition stops, and says why
+    settings = _bus_settings(arbiter_estimator="no-such-estimator")
+    with pytest.raises((ServicesError, ConfigError)) as info:
+        with LiveServices(settings, timeout_s=5.0):
+            pass
+    assert "no-such-estimator" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_cli_live_study_writes_what_it_ran_on(tmp_path: Path, capsys) -> None:
+    from sims.runtime import free_port
+
+    out = tmp_path / "out"
+    rc = main(["study", "--out", str(out), "--participants", "1", "--repetitions", "1", "--tasks", "suturing",
+               "--no-plots", "--live", "--connect", f"tcp/127.0.0.1:{free_port()}", "--namespace", "clistudy"])
+    assert rc == 0
+    assert "on the live services" in capsys.readouterr().err
+    data = json.loads((out / "study.json").read_text())
+    assert data["pipeline"] == "live services over Zenoh"
+    assert len(data["trials"]) == 3 and all(t["completed"] for t in data["trials"])

@@ -20,6 +20,8 @@ every condition (common random numbers: the comparison between conditions is pai
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -135,23 +137,47 @@ def _frame(seq: int, stamp_ns: int, hands: dict, hand_vel: dict, teleop: Teleop,
 def run_trial(task: Task, participant: Participant, condition: Condition, config: StudyConfig,
               rng: np.random.Generator, trial_index: int = 0, keep_trace: bool = False,
               use_pipeline: bool | None = None, model: FcmModel | None = None,
-              features: list[tuple[float, float, float]] | None = None) -> tuple[Trial, Trace]:
+              features: list[tuple[float, float, float]] | None = None, live: bool = False) -> tuple[Trial, Trace]:
     """One closed-loop trial. ``use_pipeline`` forces (or skips) the pipeline for a
     fixed condition; by default only conditions whose MSF can move run it. ``model``:
     the participant's calibrated model, for an estimator that takes one. ``features``:
-    if given, every sample's (f1, f2, f3) of both arms is appended to it."""
+    if given, every sample's (f1, f2, f3) of both arms is appended to it. ``live``: the
+    pipeline is the live services over Zenoh (:mod:`sims.study.live`), not the pure
+    classes."""
+    with ExitStack() as stack:
+        return _run_trial(task, participant, condition, config, rng, trial_index, keep_trace, use_pipeline,
+                          model, features, live, stack)
+
+
+def _run_trial(task: Task, participant: Participant, condition: Condition, config: StudyConfig,
+               rng: np.random.Generator, trial_index: int, keep_trace: bool, use_pipeline: bool | None,
+               model: FcmModel | None, features: list[tuple[float, float, float]] | None, live: bool,
+               stack: ExitStack) -> tuple[Trial, Trace]:
     from services.feature_extractor.features import FeatureExtractor
     from services.intent_estimator.estimators import create
     from sims.offline import Pipeline
 
     settings = condition.settings
     fixed = condition.fixed_msf
-    pipeline = None
+    step: Callable[[KinematicsFrame], float] | None = None
+    msf = fixed
     if use_pipeline if use_pipeline is not None else fixed is None:
-        estimators = {a: create(settings.arbiter_estimator, settings, a) for a in ARMS}
-        if model is not None:
-            estimators = {a: e.with_model(model) or e for a, e in estimators.items()}
-        pipeline = Pipeline(settings, estimators)
+        if live:
+            from sims.study.live import LiveServices
+
+            services = stack.enter_context(LiveServices(settings, model))
+            step, msf = services.step, services.msf
+        else:
+            estimators = {a: create(settings.arbiter_estimator, settings, a) for a in ARMS}
+            if model is not None:
+                estimators = {a: e.with_model(model) or e for a, e in estimators.items()}
+            pipeline = Pipeline(settings, estimators)
+
+            def pure_step(frame: KinematicsFrame) -> float:
+                pipeline.step(frame)
+                return pipeline.arbiter.msf
+
+            step, msf = pure_step, pipeline.arbiter.msf
     extractors = {a: FeatureExtractor.from_settings(a, settings) for a in ARMS} if features is not None else None
     period_ns = round(1e9 / settings.rate_hz)
     dt = period_ns * 1e-9
@@ -159,7 +185,6 @@ def run_trial(task: Task, participant: Participant, condition: Condition, config
     hands0 = operator.hand_positions()
     teleop = Teleop(task.follower_start, task.rcm, hands0, config.teleop.follower_bandwidth_hz, dt)
     monitor = CollisionMonitor(task, config.teleop.tip_radius)
-    msf = fixed if pipeline is None else pipeline.arbiter.msf
     ts, left, right, msfs, clutches, phases = [0.0], [teleop.tip("left")], [teleop.tip("right")], [msf], [False], \
         [operator.phase]
     max_samples = int(config.study.max_trial_s / dt)
@@ -178,13 +203,12 @@ def run_trial(task: Task, participant: Participant, condition: Condition, config
         msfs.append(msf)
         clutches.append(clutch)
         phases.append(operator.phase)
-        if pipeline is not None or extractors is not None:
+        if step is not None or extractors is not None:
             frame = _frame(k, k * period_ns, hands, hand_vel, teleop, clutch, operator.phase)
             if extractors is not None and features is not None:
                 features.extend(extractors[a].update(frame) for a in ARMS)
-            if pipeline is not None:
-                pipeline.step(frame)
-                msf = pipeline.arbiter.msf
+            if step is not None:
+                msf = step(frame)
     trace = Trace(np.asarray(ts), {"left": np.asarray(left), "right": np.asarray(right)}, np.asarray(msfs),
                   np.asarray(clutches, dtype=bool), phases, monitor.events)
     jerks = [metrics.mean_squared_jerk(trace.t, trace.tips[a]) for a in ARMS]
@@ -263,10 +287,13 @@ class StudyResult:
     runtime_s: float
     calibrations: list[Calibration] = field(default_factory=list)
     examples: dict[tuple[str, str], Trace] = field(default_factory=dict)  # (task, condition)
+    live: bool = False  # the moving conditions ran on the live services over Zenoh
 
 
-def run_study(settings: Settings, config: StudyConfig, extra_conditions: dict[str, Path] | None = None) -> StudyResult:
-    """Every participant, every block in the participant's order; pure (writes nothing)."""
+def run_study(settings: Settings, config: StudyConfig, extra_conditions: dict[str, Path] | None = None,
+              live: bool = False) -> StudyResult:
+    """Every participant, every block in the participant's order; writes nothing.
+    ``live``: conditions whose MSF can move run on the live services over Zenoh."""
     start = time.perf_counter()
     conditions = default_conditions(settings, config, extra_conditions)
     by_name = {c.name: c for c in conditions}
@@ -287,22 +314,22 @@ def run_study(settings: Settings, config: StudyConfig, extra_conditions: dict[st
             rng = np.random.default_rng([config.study.seed, 3, person.index, TASK_NAMES.index(task_name), rep])
             keep = person.index == example and rep == 0
             trial, trace = run_trial(tasks[task_name], person, by_name[cond_name], config, rng, practice + index,
-                                     keep, model=model)
+                                     keep, model=model, live=live)
             trial.repetition = rep
             trial.trace = None
             if keep:
                 examples[(task_name, cond_name)] = trace
             trials.append(trial)
-    return StudyResult(config, conditions, people, trials, time.perf_counter() - start, calibrations, examples)
+    return StudyResult(config, conditions, people, trials, time.perf_counter() - start, calibrations, examples, live)
 
 
 def study(settings: Settings, config: StudyConfig, out: Path, extra_conditions: dict[str, Path] | None = None,
-          plots: bool = True) -> StudyResult:
+          plots: bool = True, live: bool = False) -> StudyResult:
     """``sims study``: run it, write study.json, table.txt and (unless ``plots`` is
     False) the PNGs to ``out``; return the result."""
     from sims.study import table
 
-    result = run_study(settings, config, extra_conditions)
+    result = run_study(settings, config, extra_conditions, live)
     table.write(result, out)
     if plots:
         from sims.study import plots as plotting
@@ -321,7 +348,7 @@ def parse_condition(text: str) -> tuple[str, Path]:
 
 def study_command(settings: Settings, out: Path, study_config: Path | None = None, *, participants: int | None = None,
                   repetitions: int | None = None, seed: int | None = None, tasks: list[str] | None = None,
-                  conditions: list[str] | None = None, plots: bool = True) -> int:
+                  conditions: list[str] | None = None, plots: bool = True, live: bool = False) -> int:
     """``sims study``: print the table, say where everything went."""
     import sys
 
@@ -330,9 +357,10 @@ def study_command(settings: Settings, out: Path, study_config: Path | None = Non
     config = load_study_config(study_config, participants=participants, repetitions=repetitions, seed=seed,
                                tasks=tasks)
     extra = dict(parse_condition(c) for c in conditions or [])
-    result = study(settings, config, out, extra, plots=plots)
+    result = study(settings, config, out, extra, plots=plots, live=live)
     print((out / "table.txt").read_text(), end="")
     incomplete = sum(not t.completed for t in result.trials)
     print(f"study: {len(result.trials)} simulated trials in {result.runtime_s:.1f} s"
+          + (" (SIMS conditions on the live services)" if live else "")
           + (f", {incomplete} incomplete" if incomplete else "") + f" -> {out}", file=sys.stderr)
     return 0

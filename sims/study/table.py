@@ -156,6 +156,7 @@ def to_json(result, table: dict) -> dict[str, Any]:  # noqa: ANN001
         "simulation": True,
         "note": SIMULATION_NOTE,
         "runtime_s": result.runtime_s,
+        "pipeline": "live services over Zenoh" if result.live else "pure classes",
         "metrics": {key: {"label": label, "unit": unit} for key, label, unit in METRICS},
         "table": table,
         "collision_change_pct": collision_change(result, table),
