@@ -133,10 +133,13 @@ class Composition:
     they still talk over Zenoh (key expressions, liveliness, stats), but a sample from
     one to another never leaves the process. One stop event stops them all."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(self, settings: Settings, freeze: bool = True) -> None:
         self.settings = settings
         self.stop = threading.Event()
         self.session: zenoh.Session | None = None
+        # the nodes may gc.freeze() the process (see Node.serve_until): right when the
+        # composition is the process; not for one a longer program opens and closes
+        self.freeze = freeze
 
     def __enter__(self) -> Composition:
         zenoh.try_init_log_from_env()
@@ -388,7 +391,8 @@ class Node:
             # what exists once the node is wired (modules, models, Zenoh objects) lives as
             # long as the process: out of the cyclic collector's sight, a full collection
             # costs microseconds, not the ~13 ms it takes here at 40,000 objects
-            gc.freeze()
+            if self.composition is None or self.composition.freeze:
+                gc.freeze()
             now = time.monotonic()
             self._due = [now + p for p, _ in self._timers] + [now]
             self._timers.append((self.settings.stats_period_s, self._publish_stats))

@@ -230,6 +230,18 @@ def test_live_trial_equals_the_pure_one(config) -> None:
     assert ta.msf.max() > ta.msf.min()  # the MSF moved: the services were doing something
 
 
+def test_live_trials_leave_the_collector_alone(config) -> None:
+    import gc
+
+    # a service's process freezes what it holds once wired; a study that composes the
+    # services trial after trial must not (each trial's garbage would stay for good)
+    settings = _bus_settings()
+    before = gc.get_freeze_count()
+    runner.run_trial(build_task("suturing", config), runner.participants(config)[0],
+                     runner.Condition("SIMS", settings), config, np.random.default_rng(1), live=True)
+    assert gc.get_freeze_count() == before
+
+
 def test_live_trial_starts_from_the_failsafe_minimum(config) -> None:
     # msf_init above msf_min: with no intent yet the live arbiter fails safe to msf_min,
     # and the trial is the pure one started there

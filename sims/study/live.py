@@ -56,8 +56,9 @@ class LiveServices:
         from sims.supervisor import in_process_services
 
         s, ns = self.settings, self.settings.namespace
-        self._comp = Composition(s).__enter__()
         try:
+            # not frozen: the study goes on after the trial, its garbage must stay collectable
+            self._comp = Composition(s, freeze=False).__enter__()
             session = self._comp.session
             assert session is not None
             self._sub = session.declare_subscriber(keys.msf(ns), zenoh.handlers.Callback(self._on_scale, indirect=False))
