@@ -202,7 +202,10 @@ class Node:
         self.step_us = Percentiles()
         self.composition = composition
         self.stop = composition.stop if composition is not None else threading.Event()
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        # not queue.SimpleQueue: in CPython 3.11 its get(timeout) can block for good when a
+        # signal lands near the timeout's end (SIGTERM then never stops an idle service;
+        # tests/test_faults.py has the case). queue.Queue waits on a lock that re-arms.
+        self._queue: queue.Queue = queue.Queue()
         self._queue_max = settings.queue_size
         self._lock = threading.Lock()  # held while a handler, timer or call_soon runs
         self._pending = 0  # queued or being handled by the worker; changed under _count_lock

@@ -239,3 +239,37 @@ def test_a_handler_that_raises_on_zenohs_thread_stops_the_node(bus) -> None:
         pub.put(_features(0))
         with pytest.raises(RuntimeError, match="a bug"):
             node.serve_until(time.time_ns() + 3e9)
+
+
+PESTERED_NODE = """
+import os, signal, sys, threading, time
+from sims.config import load_settings
+from sims.runtime import Node
+
+signal.signal(signal.SIGUSR1, lambda *_: None)  # a harmless signal, many times a second
+
+def pester():
+    while True:
+        time.sleep(0.001)
+        os.kill(os.getpid(), signal.SIGUSR1)
+
+settings = load_settings(namespace="pester", zenoh={"connect": [sys.argv[1]]})
+with Node(settings, "test", "pestered", inline=True) as node:
+    node.every(0.01, lambda: None)  # short waits: many chances for a signal at a wait's end
+    threading.Thread(target=pester, daemon=True).start()
+    t0 = time.monotonic()
+    node.serve_until(time.time_ns() + 4e9)
+    print(f"returned after {time.monotonic() - t0:.2f} s", flush=True)
+os._exit(0)
+"""
+
+
+def test_the_worker_loop_survives_signals_and_stops_on_time() -> None:
+    """The worker's wait for a sample must wake on time however often a signal lands in
+    it (CPython 3.11's SimpleQueue.get(timeout) can block for good then, and SIGTERM
+    would never stop an idle service)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    p = subprocess.run([sys.executable, "-c", PESTERED_NODE, endpoint], capture_output=True, text=True, timeout=30)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "returned after" in p.stdout
+    assert float(p.stdout.split()[2]) < 5.5
