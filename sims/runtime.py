@@ -53,6 +53,7 @@ RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor":
 TX_QUEUE_BATCHES = 16
 WAIT_BEFORE_DROP_US = 20_000
 SLOW_STEPS_BACKOFF = 100  # after a slow step, this many quick ones before handling inline again
+STOP_POLL_S = 0.25  # an idle worker wakes this often to see the stop event (each wake costs CPU)
 
 
 def zenoh_config(settings: Settings) -> zenoh.Config:
@@ -217,7 +218,7 @@ class Node:
         self._failed: BaseException | None = None  # a handler that raised on Zenoh's thread
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
-        self._timers: list[tuple[float, Callable[[], None]]] = []
+        self._timers: list[tuple[float, Callable[[], float | None]]] = []
         self._due: list[float] | None = None
         self._stats_seq = 0
         self._before_stats: list[Callable[[], None]] = []
@@ -308,8 +309,10 @@ class Node:
         assert self.session is not None, "queryable() needs an open Node"
         self._declared.append(self.session.declare_queryable(key, on_query))
 
-    def every(self, period_s: float, fn: Callable[[], None]) -> None:
-        """Run ``fn`` on the worker thread every ``period_s`` (timers never race handlers)."""
+    def every(self, period_s: float, fn: Callable[[], float | None]) -> None:
+        """Run ``fn`` on the worker thread every ``period_s`` (timers never race handlers).
+        If ``fn`` returns a number, the next run is that many seconds after this one
+        instead: a timer that knows it has nothing to do for a while need not wake."""
         self._timers.append((period_s, fn))
 
     def call_soon(self, fn: Callable[[], None]) -> None:
@@ -408,9 +411,10 @@ class Node:
             for i, (period, fn) in enumerate(timers):
                 if now >= due[i]:
                     with self._lock:
-                        fn()
-                    due[i] = max(due[i] + period, now)
-            wait = min(min(due) - time.monotonic(), remaining, 0.1)
+                        after = fn()
+                    due[i] = max(due[i] + period, now) if after is None else now + after
+            # the stop event does not wake the queue: look at it at least this often
+            wait = min(min(due) - time.monotonic(), remaining, STOP_POLL_S)
             try:
                 item = q.get(timeout=max(wait, 0.0)) if wait > 0 else q.get_nowait()
             except queue.Empty:

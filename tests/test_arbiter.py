@@ -310,6 +310,20 @@ def test_tick_ramps_down_to_min_at_failsafe_rate():
     assert a.tick(now + 10_000 * MS).msf == 0.2
 
 
+def test_next_tick_waits_for_the_freshest_arm_to_go_stale():
+    a = arb()  # stale_timeout 0.25 s
+    assert a.next_tick_s(0, 0.02) == 0.02  # no intent yet: fail-safe steps
+    a.update("left", 0, 0, NEUTRAL, 1.0, 100 * MS)
+    a.update("right", 0, 0, NEUTRAL, 1.0, 150 * MS)
+    # the freshest (right, seen at 150 ms) goes stale after 400 ms; then a 1 ms margin
+    assert a.next_tick_s(200 * MS, 0.02) == pytest.approx(0.201, abs=1e-12)
+    assert a.tick(200 * MS + round(0.201 * 1e9)) is not None  # and then it has gone stale
+    assert a.next_tick_s(500 * MS, 0.02) == 0.02  # failing safe: one ramp step
+    # left stale, right fresh: nothing to do until right goes stale too
+    a.update("right", 1, 16 * MS, NEUTRAL, 1.0, 600 * MS)
+    assert a.next_tick_s(600 * MS, 0.02) == pytest.approx(0.251, abs=1e-12)
+
+
 def test_tick_before_any_intent():
     a = arb(msf_init=0.4)
     o = a.tick(1000 * MS)

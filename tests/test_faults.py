@@ -273,3 +273,18 @@ def test_the_worker_loop_survives_signals_and_stops_on_time() -> None:
     assert p.returncode == 0, p.stderr[-2000:]
     assert "returned after" in p.stdout
     assert float(p.stdout.split()[2]) < 5.5
+
+
+def test_a_timer_that_returns_a_delay_sleeps_that_long(bus) -> None:
+    calls: list[float] = []
+
+    def slow() -> float:
+        calls.append(time.monotonic())
+        return 0.3  # nothing to do for 0.3 s, whatever the period
+
+    with Node(bus.settings(), "test", "timer") as node:
+        node.every(0.02, slow)
+        node.serve_until(time.time_ns() + 1.0e9)
+    assert 3 <= len(calls) <= 5  # at 0, 0.3, 0.6, 0.9 s; at 0.02 s it would be about 50
+    gaps = [b - a for a, b in zip(calls, calls[1:])]
+    assert all(g >= 0.29 for g in gaps)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 ARMS = ("left", "right")
 HISTORY = 64  # frames an arm's intents may run ahead of the other's
+STALE_MARGIN_S = 0.001  # next_tick_s: wake this long after the deadline, so it has passed
 FINE, NEUTRAL, COARSE = 0, 1, 2
 
 
@@ -162,6 +163,16 @@ class MsfArbiter:
         self._out_stamp_ns, self._out_seen_ns = stamp_ns, now_ns
         return Output(seq, stamp_ns, self.msf, self.arms["left"].msf if left is None else left,
                       self.arms["right"].msf if right is None else right, False)
+
+    def next_tick_s(self, now_ns: int, tick_s: float) -> float:
+        """Seconds until :meth:`tick` has something to do: while an arm is fresh, until
+        just after the freshest goes stale (nothing can fail safe before); failing safe
+        (or before any intent), one ramp step of ``tick_s``."""
+        seen = [a.seen_ns for a in self.arms.values() if a.seen_ns is not None]
+        if not seen:
+            return tick_s
+        left_s = (max(seen) + self._stale_ns - now_ns) * 1e-9
+        return tick_s if left_s < 0 else left_s + STALE_MARGIN_S
 
     def tick(self, now_ns: int) -> Output | None:
         """Called periodically: with no fresh intent at all, ramp down to msf_min."""

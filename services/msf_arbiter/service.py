@@ -119,6 +119,15 @@ def main(settings: Settings, duration_s: float | None = None, composition: Compo
         node.subscribe(keys.intent_all(node.ns), Intent, on_intent)
         node.queryable(keys.ctl(node.ns, "arbiter"), on_ctl)
         node.before_stats(report)
-        # the fail-safe needs no faster clock than 50 Hz; the output rate follows the input
-        node.every(max(1.0 / settings.rate_hz, FAILSAFE_TICK_S), lambda: publish(arbiter.tick(time.time_ns())))
+        # the fail-safe needs no faster clock than 50 Hz; the output rate follows the input.
+        # While intents are fresh nothing can fail safe before the freshest goes stale:
+        # the timer sleeps until then (about 4 wakes a second at 60 Hz input, not 50)
+        tick_s = max(1.0 / settings.rate_hz, FAILSAFE_TICK_S)
+
+        def failsafe() -> float:
+            now = time.time_ns()
+            publish(arbiter.tick(now))
+            return arbiter.next_tick_s(now, tick_s)
+
+        node.every(tick_s, failsafe)
         node.spin(duration_s)
