@@ -10,6 +10,7 @@ for the current model, so a late or restarted estimator does not wait for a refi
 from __future__ import annotations
 
 import logging
+import math
 
 from services.intent_estimator.estimators import IntentEstimator, create
 from services.intent_estimator.fcm import validate_model
@@ -102,9 +103,11 @@ def main(settings: Settings, arm: str, impl: str, duration_s: float | None = Non
         # Asked again shortly after, in case the trainer was not yet discovered.
         asks = iter((0, 1, 2))
 
-        def ask() -> None:
-            if next(asks, None) is not None:
-                node.session.get(keys.model(ns, arm), on_reply, timeout=1.0)
+        def ask() -> float | None:
+            if next(asks, None) is None:
+                return math.inf  # asked enough: this timer need not wake again
+            node.session.get(keys.model(ns, arm), on_reply, timeout=1.0)
+            return None
 
         ask()
         node.every(0.3, ask)
