@@ -144,88 +144,85 @@ def run_trial(task: Task, participant: Participant, condition: Condition, config
     if given, every sample's (f1, f2, f3) of both arms is appended to it. ``live``: the
     pipeline is the live services over Zenoh (:mod:`sims.study.live`), not the pure
     classes."""
-    with ExitStack() as stack:
-        return _run_trial(task, participant, condition, config, rng, trial_index, keep_trace, use_pipeline,
-                          model, features, live, stack)
-
-
-def _run_trial(task: Task, participant: Participant, condition: Condition, config: StudyConfig,
-               rng: np.random.Generator, trial_index: int, keep_trace: bool, use_pipeline: bool | None,
-               model: FcmModel | None, features: list[tuple[float, float, float]] | None, live: bool,
-               stack: ExitStack) -> tuple[Trial, Trace]:
     from services.feature_extractor.features import FeatureExtractor
-    from services.intent_estimator.estimators import create
-    from sims.offline import Pipeline
 
     settings = condition.settings
     fixed = condition.fixed_msf
-    step: Callable[[KinematicsFrame], float] | None = None
-    msf = fixed
-    if use_pipeline if use_pipeline is not None else fixed is None:
-        if live:
-            from sims.study.live import LiveServices
+    moving = use_pipeline if use_pipeline is not None else fixed is None
+    with ExitStack() as stack:
+        step, msf = _stepper(settings, model, live, stack) if moving else (None, fixed)
+        extractors = {a: FeatureExtractor.from_settings(a, settings) for a in ARMS} if features is not None else None
+        period_ns = round(1e9 / settings.rate_hz)
+        dt = period_ns * 1e-9
+        operator = Operator(participant, task, config.operator, config.teleop, rng, trial_index, dt)
+        hands0 = operator.hand_positions()
+        teleop = Teleop(task.follower_start, task.rcm, hands0, config.teleop.follower_bandwidth_hz, dt)
+        monitor = CollisionMonitor(task, config.teleop.tip_radius)
+        ts, left, right, msfs, clutches, phases = [0.0], [teleop.tip("left")], [teleop.tip("right")], [msf], [False], \
+            [operator.phase]
+        max_samples = int(config.study.max_trial_s / dt)
+        k = 0
+        while not operator.done and k < max_samples:
+            k += 1
+            t = k * dt
+            tips = {"left": teleop.tip("left"), "right": teleop.tip("right")}
+            hands, hand_vel, clutch = operator.tick(t, tips, msf)
+            teleop.step(hands, clutch, msf)
+            tips = {"left": teleop.tip("left"), "right": teleop.tip("right")}
+            monitor.update(t, tips, operator.goals(), operator.carrying())
+            ts.append(t)
+            left.append(tips["left"])
+            right.append(tips["right"])
+            msfs.append(msf)
+            clutches.append(clutch)
+            phases.append(operator.phase)
+            if step is not None or extractors is not None:
+                frame = _frame(k, k * period_ns, hands, hand_vel, teleop, clutch, operator.phase)
+                if extractors is not None and features is not None:
+                    features.extend(extractors[a].update(frame) for a in ARMS)
+                if step is not None:
+                    msf = step(frame)
+        trace = Trace(np.asarray(ts), {"left": np.asarray(left), "right": np.asarray(right)}, np.asarray(msfs),
+                      np.asarray(clutches, dtype=bool), phases, monitor.events)
+        jerks = [metrics.mean_squared_jerk(trace.t, trace.tips[a]) for a in ARMS]
+        stats = metrics.msf_stats(trace.msf, trace.t)
+        trial = Trial(
+            participant=participant.index, task=task.name, condition=condition.name, repetition=0, order=trial_index,
+            completed=operator.done and operator.gave_up == 0,
+            collisions=monitor.count, contacts=monitor.contacts, tolerance_violations=monitor.tolerance,
+            clutches=metrics.clutch_events(trace.t, trace.clutch)[0],
+            time_s=metrics.completion_time(trace.t),
+            path_length_m=sum(metrics.path_length(trace.tips[a]) for a in ARMS),
+            msj=None if any(j is None for j in jerks) else float(np.mean(jerks)),
+            msf_mean=stats["mean"], msf_min=float(trace.msf.min()), msf_max=float(trace.msf.max()),
+            submovements=operator.submovements,
+            trace=trace if keep_trace else None,
+        )
+        return trial, trace
 
-            services = stack.enter_context(LiveServices(settings, model))
-            step, msf = services.step, services.msf
-        else:
-            estimators = {a: create(settings.arbiter_estimator, settings, a) for a in ARMS}
-            if model is not None:
-                estimators = {a: e.with_model(model) or e for a, e in estimators.items()}
-            pipeline = Pipeline(settings, estimators)
 
-            def pure_step(frame: KinematicsFrame) -> float:
-                pipeline.step(frame)
-                return pipeline.arbiter.msf
+def _stepper(settings: Settings, model: FcmModel | None, live: bool,
+             stack: ExitStack) -> tuple[Callable[[KinematicsFrame], float], float]:
+    """The pipeline of a trial whose MSF can move: a frame in, the MSF it led to out,
+    and the MSF before the first frame. Live services are closed with ``stack``."""
+    if live:
+        from sims.study.live import LiveServices
 
-            step, msf = pure_step, pipeline.arbiter.msf
-    extractors = {a: FeatureExtractor.from_settings(a, settings) for a in ARMS} if features is not None else None
-    period_ns = round(1e9 / settings.rate_hz)
-    dt = period_ns * 1e-9
-    operator = Operator(participant, task, config.operator, config.teleop, rng, trial_index, dt)
-    hands0 = operator.hand_positions()
-    teleop = Teleop(task.follower_start, task.rcm, hands0, config.teleop.follower_bandwidth_hz, dt)
-    monitor = CollisionMonitor(task, config.teleop.tip_radius)
-    ts, left, right, msfs, clutches, phases = [0.0], [teleop.tip("left")], [teleop.tip("right")], [msf], [False], \
-        [operator.phase]
-    max_samples = int(config.study.max_trial_s / dt)
-    k = 0
-    while not operator.done and k < max_samples:
-        k += 1
-        t = k * dt
-        tips = {"left": teleop.tip("left"), "right": teleop.tip("right")}
-        hands, hand_vel, clutch = operator.tick(t, tips, msf)
-        teleop.step(hands, clutch, msf)
-        tips = {"left": teleop.tip("left"), "right": teleop.tip("right")}
-        monitor.update(t, tips, operator.goals(), operator.carrying())
-        ts.append(t)
-        left.append(tips["left"])
-        right.append(tips["right"])
-        msfs.append(msf)
-        clutches.append(clutch)
-        phases.append(operator.phase)
-        if step is not None or extractors is not None:
-            frame = _frame(k, k * period_ns, hands, hand_vel, teleop, clutch, operator.phase)
-            if extractors is not None and features is not None:
-                features.extend(extractors[a].update(frame) for a in ARMS)
-            if step is not None:
-                msf = step(frame)
-    trace = Trace(np.asarray(ts), {"left": np.asarray(left), "right": np.asarray(right)}, np.asarray(msfs),
-                  np.asarray(clutches, dtype=bool), phases, monitor.events)
-    jerks = [metrics.mean_squared_jerk(trace.t, trace.tips[a]) for a in ARMS]
-    stats = metrics.msf_stats(trace.msf, trace.t)
-    trial = Trial(
-        participant=participant.index, task=task.name, condition=condition.name, repetition=0, order=trial_index,
-        completed=operator.done and operator.gave_up == 0,
-        collisions=monitor.count, contacts=monitor.contacts, tolerance_violations=monitor.tolerance,
-        clutches=metrics.clutch_events(trace.t, trace.clutch)[0],
-        time_s=metrics.completion_time(trace.t),
-        path_length_m=sum(metrics.path_length(trace.tips[a]) for a in ARMS),
-        msj=None if any(j is None for j in jerks) else float(np.mean(jerks)),
-        msf_mean=stats["mean"], msf_min=float(trace.msf.min()), msf_max=float(trace.msf.max()),
-        submovements=operator.submovements,
-        trace=trace if keep_trace else None,
-    )
-    return trial, trace
+        services = stack.enter_context(LiveServices(settings, model))
+        return services.step, services.msf
+    from services.intent_estimator.estimators import create
+    from sims.offline import Pipeline
+
+    estimators = {a: create(settings.arbiter_estimator, settings, a) for a in ARMS}
+    if model is not None:
+        estimators = {a: e.with_model(model) or e for a, e in estimators.items()}
+    pipeline = Pipeline(settings, estimators)
+
+    def step(frame: KinematicsFrame) -> float:
+        pipeline.step(frame)
+        return pipeline.arbiter.msf
+
+    return step, pipeline.arbiter.msf
 
 
 def participants(config: StudyConfig) -> list[Participant]:
