@@ -44,6 +44,15 @@ def _pct(values: list[float], q: float) -> float:
     return float("nan") if p is None else p
 
 
+def _latency(results: list, prefix: str = "") -> dict:  # noqa: ANN001
+    """Medians over runs of p50 and p99, and the samples sent and received in all."""
+    def med(q: float) -> int:
+        return round(statistics.median(_pct(r.latency_us, q) for r in results))
+
+    return {f"{prefix}p50_us": med(0.5), f"{prefix}p99_us": med(0.99),
+            f"{prefix}sent": sum(r.sent for r in results), f"{prefix}received": sum(r.received for r in results)}
+
+
 def _cpu_medians(results: list, mode: str, rate: float) -> list[dict]:  # noqa: ANN001
     out = []
     for name in [c["service"] for c in results[0].cpu]:
@@ -93,18 +102,9 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                 pipes.append(live.pipeline(mode, rate, SECONDS[rate], port + 1))
                 shaped.append(live.floor(mode, rate, SECONDS[rate], port + 2, topology="pipeline"))
                 port += 3
-            med = lambda rs, q: statistics.median(_pct(r.latency_us, q) for r in rs)  # noqa: E731
-            entry = {
-                "rate_hz": rate, "mode": mode,
-                "p50_us": round(med(pipes, 0.5)), "p99_us": round(med(pipes, 0.99)),
-                "max_us": round(statistics.median(max(r.latency_us) for r in pipes)),
-                "sent": sum(r.sent for r in pipes), "received": sum(r.received for r in pipes),
-                "floor_p50_us": round(med(floors, 0.5)), "floor_p99_us": round(med(floors, 0.99)),
-                "floor_sent": sum(r.sent for r in floors), "floor_received": sum(r.received for r in floors),
-                "shaped_floor_p50_us": round(med(shaped, 0.5)), "shaped_floor_p99_us": round(med(shaped, 0.99)),
-                "shaped_floor_sent": sum(r.sent for r in shaped),
-                "shaped_floor_received": sum(r.received for r in shaped),
-            }
+            entry = {"rate_hz": rate, "mode": mode, **_latency(pipes),
+                     "max_us": round(statistics.median(max(r.latency_us) for r in pipes)),
+                     **_latency(floors, "floor_"), **_latency(shaped, "shaped_floor_")}
             entry["p99_ratio"] = round(entry["p99_us"] / entry["floor_p99_us"], 2)
             entry["p99_ratio_shaped"] = round(entry["p99_us"] / entry["shaped_floor_p99_us"], 2)
             result["live"].append(entry)

@@ -85,6 +85,22 @@ class Bench:
             except subprocess.TimeoutExpired:
                 p.kill()
 
+    def measure(self, mode: str, argvs: dict[str, list[str]], alive: str, n_alive: int, in_key: str,
+                out_key: str, seconds: float) -> Result:
+        """Open the source-and-sink session, start ``argvs`` (name -> argv, their CPU is
+        measured), wait for ``n_alive`` liveliness tokens on ``alive``, run, stop them."""
+        def ready(session: zenoh.Session) -> bool:
+            return len(list(session.liveliness().get(alive, timeout=1.0))) >= n_alive
+
+        try:
+            with zenoh.open(zenoh_config(self.settings)) as session:
+                pids = {name: self.spawn(argv).pid for name, argv in argvs.items()}
+                r = self.run(session, in_key, out_key, ready, seconds, pids)
+        finally:
+            self.stop()
+        r.mode = mode
+        return r
+
     def run(self, session: zenoh.Session, in_key: str, out_key: str, ready, seconds: float,  # noqa: ANN001
             cpu_pids: dict[str, int] | None = None) -> Result:
         got: list[tuple[int, bytes]] = []
@@ -143,30 +159,14 @@ SERVICES = [
 ]
 
 
-def _alive(n: int, ns: str):  # noqa: ANN202
-    def ready(session: zenoh.Session) -> bool:
-        return len(list(session.liveliness().get(keys.alive_all(ns), timeout=1.0))) >= n
-    return ready
-
-
 def pipeline(mode: str, rate_hz: float, seconds: float, port: int) -> Result:
     b = Bench(port, rate_hz)
     sims = [sys.executable, "-m", "sims"]
-    try:
-        with zenoh.open(zenoh_config(b.settings)) as session:
-            pids = None
-            if mode == "processes":
-                pids = {name: b.spawn([*sims, "run", *argv, *b.args]).pid for name, argv in SERVICES}
-                ready = _alive(len(SERVICES), b.ns)
-            else:
-                p = b.spawn([*sims, "up", "--in-process", "--no-trainer", "--source", "none", *b.args])
-                pids = {"in-process (5 services)": p.pid}
-                ready = _alive(len(SERVICES), b.ns)
-            r = b.run(session, keys.kinematics(b.ns), keys.msf(b.ns), ready, seconds, pids)
-    finally:
-        b.stop()
-    r.mode = mode
-    return r
+    if mode == "processes":
+        argvs = {name: [*sims, "run", *argv, *b.args] for name, argv in SERVICES}
+    else:
+        argvs = {"in-process (5 services)": [*sims, "up", "--in-process", "--no-trainer", "--source", "none", *b.args]}
+    return b.measure(mode, argvs, keys.alive_all(b.ns), len(SERVICES), keys.kinematics(b.ns), keys.msf(b.ns), seconds)
 
 
 def _edges(topology: str, port: int) -> tuple[str, str, list[list[str]]]:
@@ -189,21 +189,11 @@ def floor(mode: str, rate_hz: float, seconds: float, port: int, topology: str = 
     key_in, key_out, services = _edges(topology, port)
     argv = [sys.executable, "-m", "sims.bench.relay", b.endpoint]
     label = "bare relay" if topology == "chain" else "shaped relay"
-    try:
-        with zenoh.open(zenoh_config(b.settings)) as session:
-            if mode == "processes":
-                pids = {f"{label} {i + 1} (floor)": b.spawn([*argv, *edges]).pid for i, edges in enumerate(services)}
-            else:
-                pids = {f"{label}s, one process (floor)": b.spawn([*argv, *sum(services, [])]).pid}
-
-            def ready(s: zenoh.Session) -> bool:
-                return len(list(s.liveliness().get(f"bench{port}/*/alive", timeout=1.0))) >= len(services)
-
-            r = b.run(session, key_in, key_out, ready, seconds, pids)
-    finally:
-        b.stop()
-    r.mode = mode
-    return r
+    if mode == "processes":
+        argvs = {f"{label} {i + 1} (floor)": [*argv, *edges] for i, edges in enumerate(services)}
+    else:
+        argvs = {f"{label}s, one process (floor)": [*argv, *sum(services, [])]}
+    return b.measure(mode, argvs, f"bench{port}/*/alive", len(services), key_in, key_out, seconds)
 
 
 SUBSCRIBERS = {  # what one subscriber costs, from no Python at all to a bare relay
@@ -218,16 +208,5 @@ def subscriber_cost(rate_hz: float, seconds: float, port: int) -> Result:
     b = Bench(port, rate_hz)
     frame, out = f"bench{port}/frame", f"bench{port}/out"
     argv = [sys.executable, "-m", "sims.bench.relay", b.endpoint]
-    try:
-        with zenoh.open(zenoh_config(b.settings)) as session:
-            pids = {name: b.spawn([*argv, f"{frame}>{kind if kind.startswith('.') else out}"]).pid
-                    for name, kind in SUBSCRIBERS.items()}
-
-            def ready(s: zenoh.Session) -> bool:
-                return len(list(s.liveliness().get(f"bench{port}/**/alive", timeout=1.0))) >= len(SUBSCRIBERS)
-
-            r = b.run(session, frame, out, ready, seconds, pids)
-    finally:
-        b.stop()
-    r.mode = "processes"
-    return r
+    argvs = {name: [*argv, f"{frame}>{kind if kind.startswith('.') else out}"] for name, kind in SUBSCRIBERS.items()}
+    return b.measure("processes", argvs, f"bench{port}/**/alive", len(SUBSCRIBERS), frame, out, seconds)
