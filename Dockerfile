@@ -1,5 +1,5 @@
 # One image for every SIMS service; the service is chosen by the command:
-#   docker run sims run msf-arbiter --mode client --connect tcp/router:7447
+#   docker run sims run msf-arbiter --mode client --connect tcp/router:7457
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1

@@ -20,7 +20,7 @@ services:
     command: ["-c", "/etc/zenoh/router.json5"]
     restart: unless-stopped
     ports:
-      - "7447:7447"
+      - "127.0.0.1:7457:7457"  # loopback only: see docs/deploy.md to serve other hosts
     volumes:
       - ./deploy/router.json5:/etc/zenoh/router.json5:ro
 

@@ -32,7 +32,7 @@ from pydantic_settings import (
 
 from sims.errors import ConfigError
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7457"
 
 
 class ZenohSettings(BaseModel):

@@ -2,8 +2,8 @@
 
 It takes the same zenoh config file as zenohd (``--zenoh-config``: listen endpoints,
 TLS, access control), flags on top. Without ``--listen`` it listens on
-``tcp/127.0.0.1:7447`` only: a router never opens a port to the network by accident;
-give ``--listen tcp/0.0.0.0:7447`` (or the host's address) to serve other machines.
+``tcp/127.0.0.1:7457`` only: a router never opens a port to the network by accident;
+give ``--listen tcp/0.0.0.0:7457`` (or the host's address) to serve other machines.
 """
 
 from __future__ import annotations

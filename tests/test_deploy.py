@@ -49,7 +49,7 @@ def test_every_service_command_is_a_valid_sims_command():
 
 def test_mounted_settings_and_router_config_load():
     s = load_settings(REPO / "deploy" / "sims.toml")
-    assert s.zenoh.mode == "client" and s.zenoh.connect == ["tcp/router:7447"]
+    assert s.zenoh.mode == "client" and s.zenoh.connect == ["tcp/router:7457"]
     zenoh.Config.from_file(str(REPO / "deploy" / "router.json5"))
     args = build_parser().parse_args(["run", "msf-arbiter", "--config", str(REPO / "deploy" / "sims.toml")])
     assert settings_from_args(args).zenoh.mode == "client"

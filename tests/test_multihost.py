@@ -95,16 +95,16 @@ def test_pipeline_across_three_hosts(hosts) -> None:
         return p
 
     try:
-        on("router", *py, "router", "--listen", f"tcp/{r_bridge}:7447", "--listen", f"tcp/{r_services}:7447",
+        on("router", *py, "router", "--listen", f"tcp/{r_bridge}:7457", "--listen", f"tcp/{r_services}:7457",
            "--namespace", ns)
         time.sleep(1.0)
-        client_s = ["--mode", "client", "--connect", f"tcp/{r_services}:7447", "--namespace", ns]
+        client_s = ["--mode", "client", "--connect", f"tcp/{r_services}:7457", "--namespace", ns]
         for argv in (["feature-extractor", "--arm", "left"], ["feature-extractor", "--arm", "right"],
                      ["intent-estimator", "--arm", "left"], ["intent-estimator", "--arm", "right"], ["msf-arbiter"]):
             on("services", *py, "run", *argv, *client_s)
         on("bridge", *py, "run", "bridge", "--source", "sim", "--mode", "client",
-           "--connect", f"tcp/{r_bridge}:7447", "--namespace", ns)
-        obs = on("services", sys.executable, "-c", OBSERVE, ns, f"tcp/{r_services}:7447", "40")
+           "--connect", f"tcp/{r_bridge}:7457", "--namespace", ns)
+        obs = on("services", sys.executable, "-c", OBSERVE, ns, f"tcp/{r_services}:7457", "40")
         out, err = obs.communicate(timeout=90)
         assert obs.returncode == 0, err
         result = json.loads(out.strip().splitlines()[-1])

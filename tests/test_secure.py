@@ -36,11 +36,11 @@ def lab(tmp_path):
                    capture_output=True)
     port = free_port()
     router = (SECURE / "router.json5").read_text()
-    router = router.replace("/etc/sims/certs", str(certs)).replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}")
+    router = router.replace("/etc/sims/certs", str(certs)).replace("tls/0.0.0.0:7457", f"tls/127.0.0.1:{port}")
     (tmp_path / "router.json5").write_text(router)
     client = (SECURE / "client.json5").read_text().replace("/etc/sims/certs", str(certs))
     for ident in IDS:
-        text = client.replace("IDENTITY", ident).replace("tls/ROUTER:7447", f"tls/127.0.0.1:{port}")
+        text = client.replace("IDENTITY", ident).replace("tls/ROUTER:7457", f"tls/127.0.0.1:{port}")
         (tmp_path / f"{ident}.json5").write_text(text)
     return tmp_path
 
