@@ -58,6 +58,19 @@ def stats_all(ns: str) -> str:
     return f"{_ns(ns)}/stats/**"
 
 
+def stats_channel(ns: str, service: str, role: str | None = None) -> str:
+    """A service's stats under a name that outlives its process (no host, no pid): the
+    viewer channel of ``sims foxglove`` and of recordings (``role``: the arm and estimator
+    of a per-arm service)."""
+    return f"{_ns(ns)}/stats/{service}/{role}" if role else f"{_ns(ns)}/stats/{service}"
+
+
+def view(ns: str, *parts: str) -> str:
+    """A viewer-only channel (transforms, poses, the 3-D scene, named labels, health):
+    derived from the keys above for Foxglove, never published on Zenoh."""
+    return "/".join((_ns(ns), "view", *parts))
+
+
 def everything(ns: str) -> str:
     return f"{_ns(ns)}/**"
 
@@ -71,6 +84,7 @@ _CARRIES = {
     ("intent", 2): "Intent",
     ("msf", 0): "Scale",
     ("model", 1): "ModelUpdate",
+    ("stats", 1): "Stats",  # stats_channel without a role
     ("stats", 2): "Stats",
 }
 

@@ -1,5 +1,10 @@
 """``sims record OUT.mcap [--keys ...]``: every message of the namespace into MCAP.
 
+The file has the channels of the live Foxglove view (:mod:`sims.foxglove.channels`):
+every key, stats under stable names, the arms' transforms and poses, the 3-D scene, the
+labels by name, service health; and in its metadata the effective settings and the
+starting model of each arm (``sims.settings``, ``sims.model``), for the report.
+
 Nothing is lost on the way: samples wait in Zenoh's own FIFO (no Python on Zenoh's
 receive thread, see :class:`sims.topics.Tap`); one loop decodes, converts to JSON and
 writes. Every
@@ -20,10 +25,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import sims
-from sims import keys
 from sims.config import Settings
 from sims.errors import DecodeError, InputError
-from sims.recording import RecordingWriter
+from sims.foxglove.channels import ViewChannels
+from sims.recording import RecordingWriter, write_settings_metadata
 from sims.runtime import Node, install_signal_handlers, instance_name
 from sims.topics import Sample, Tap, decode_any
 from sims.topics import key_patterns as topic_patterns
@@ -46,14 +51,12 @@ class RecordSummary:
                 f"{self.seconds:.1f} s -> {self.path} ({self.bytes / 1e6:.2f} MB){extra}")
 
 
-def _write(writer: RecordingWriter, summary: RecordSummary, sample: Sample) -> None:
+def _write(writer: RecordingWriter, views: ViewChannels, summary: RecordSummary, sample: Sample) -> None:
     summary.received += 1
     try:
         message = decode_any(sample.key, sample.payload)
-        if keys.message_type(sample.key) is not None:
-            writer.write(sample.key, message, sample.received_ns)
-        else:
-            writer.write_json(sample.key, json.dumps(message, allow_nan=False).encode(), sample.received_ns)
+        for rec in views.records(sample.key, message, sample.received_ns):
+            writer.write_record(rec, sample.received_ns)
     except DecodeError as exc:
         summary.undecodable[exc.reason] += 1
         return
@@ -80,7 +83,9 @@ def record(settings: Settings, out: Path, key_patterns: list[str] | None = None,
         "host": socket.gethostname(),
         "sims_version": sims.__version__,
     }
+    views = ViewChannels(settings.msf_min, settings.msf_max, settings.arbiter_estimator)
     with node, RecordingWriter(out, ns, metadata) as writer:
+        write_settings_metadata(writer, settings)
         tap = Tap(node, patterns)
         end = None if duration_s is None else started + duration_s
         next_timers = 0.0
@@ -90,9 +95,9 @@ def record(settings: Settings, out: Path, key_patterns: list[str] | None = None,
             while not node.stop.is_set() and (end is None or time.monotonic() < end):
                 sample = tap.get(timeout=0.05)
                 if sample is not None:
-                    _write(writer, summary, sample)
+                    _write(writer, views, summary, sample)
                     for more in tap.drain():
-                        _write(writer, summary, more)
+                        _write(writer, views, summary, more)
                         if time.monotonic() >= next_timers:
                             break
                 writer.maybe_flush()
@@ -109,7 +114,7 @@ def record(settings: Settings, out: Path, key_patterns: list[str] | None = None,
                     next_status = now + 1.0
         finally:
             for sample in tap.drain():  # what arrived before the stop
-                _write(writer, summary, sample)
+                _write(writer, views, summary, sample)
             tap.close()
             if show:
                 print(file=sys.stderr)

@@ -35,7 +35,7 @@ from pydantic import BaseModel, ValidationError
 
 import sims
 from sims import keys
-from sims.errors import InputError
+from sims.errors import InputError, SimsError
 from sims.messages import KinematicsFrame
 
 log = logging.getLogger("sims")
@@ -45,6 +45,9 @@ SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 SCHEMA_PREFIX = "sims."
 FLUSH_PERIOD_S = 1.0
+SETTINGS_METADATA = "sims.settings"
+MODEL_METADATA = "sims.model"
+VIEW = "view"  # sims/{ns}/view/...: channels for viewers (sims.foxglove.channels), not bus keys
 
 
 # schemas ---------------------------------------------------------------------------
@@ -105,6 +108,7 @@ class RecordingWriter:
         self._writer.start(library=f"sims {sims.__version__}")
         self._writer.add_metadata("sims", {"namespace": namespace, **(metadata or {})})
         self._schemas: dict[type[BaseModel] | None, int] = {None: 0}
+        self._named_schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.written: Counter[str] = Counter()
         self._flush_period_s = flush_period_s
@@ -126,6 +130,23 @@ class RecordingWriter:
             channel = self._writer.register_channel(key, MESSAGE_ENCODING, self._schemas[model])
             self._channels[key] = channel
         return channel
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        self._writer.add_metadata(name, values)
+
+    def write_record(self, record: Any, log_time_ns: int) -> None:
+        """A viewer record (:class:`sims.foxglove.channels.Record`): its topic, schema and
+        JSON as given, so a recording has the channels of the live Foxglove view."""
+        channel = self._channels.get(record.topic)
+        if channel is None:
+            schema = record.schema
+            sid = self._named_schemas.get(schema.name)
+            if sid is None:
+                sid = self._writer.register_schema(schema.name, schema.encoding, schema.data) if schema.name else 0
+                self._named_schemas[schema.name] = sid
+            channel = self._writer.register_channel(record.topic, MESSAGE_ENCODING, sid)
+            self._channels[record.topic] = channel
+        self._add(channel, record.topic, record.data, log_time_ns, record.publish_time_ns)
 
     def write(self, key: str, message: BaseModel, log_time_ns: int) -> None:
         """A typed message; its publish_time is its source stamp."""
@@ -159,6 +180,21 @@ class RecordingWriter:
             self._writer.add_metadata("sims.recorder", summary)
         self._writer.finish()
         self._file.close()
+
+
+def write_settings_metadata(writer: RecordingWriter, settings: Any) -> None:
+    """The effective settings and each arm's starting model, as the report shows them."""
+    from services.trainer.service import starting_model  # the estimators' own choice of model
+    from sims.config import settings_json
+
+    writer.add_metadata(SETTINGS_METADATA, {"json": settings_json(settings)})
+    models = {}
+    for arm in settings.arms:
+        try:
+            models[arm] = starting_model(settings, arm).model_dump_json()
+        except SimsError as exc:  # a model that does not load: the services will say so too
+            models[arm] = json.dumps({"error": str(exc)})
+    writer.add_metadata(MODEL_METADATA, models)
 
 
 # reading ---------------------------------------------------------------------------
@@ -234,9 +270,12 @@ class RecordingReader:
                 else:
                     yield record
 
-    def messages(self, select: Callable[[str], bool] | None = None, decode: bool = True) -> Iterator[Recorded]:
+    def messages(self, select: Callable[[str], bool] | None = None, decode: bool = True,
+                 views: bool = False) -> Iterator[Recorded]:
         """Every readable message in file order (= receive order), optionally only the
-        topics ``select`` accepts; decoded to its model when ``decode``."""
+        topics ``select`` accepts; decoded to its model when ``decode``. The viewer-only
+        channels (``sims/{ns}/view/...``: transforms, poses, scene; never on the bus) are
+        left out unless ``views``."""
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
         models: dict[int, type[BaseModel] | None] = {}
@@ -262,6 +301,8 @@ class RecordingReader:
                     bad["no channel"] += 1
                     continue
                 if select is not None and not select(channel.topic):
+                    continue
+                if not views and keys.relative(channel.topic).split("/")[0] == VIEW:
                     continue
                 payload: Any = record.data
                 if decode:
