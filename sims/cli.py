@@ -32,6 +32,8 @@ def _common(p: argparse.ArgumentParser, zenoh: bool = True) -> None:
         z.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to (repeatable)")
         z.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)")
         z.add_argument("--zenoh-config", type=Path, metavar="FILE", help="zenoh JSON5 config file")
+        z.add_argument("--secure", type=Path, metavar="CERTS", help="the secure profile: a TLS client of the lab's "
+                       "router under this service's identity, certificates from CERTS (docs/deploy.md)")
         z.add_argument("--namespace", help="keys are sims/{NS}/... (default 'default')")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
 
@@ -44,7 +46,8 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         if getattr(args, name, None) is not None:
             overrides[name] = getattr(args, name)
     nested: dict[str, dict[str, Any]] = {}
-    for name, key in (("mode", "mode"), ("connect", "connect"), ("listen", "listen"), ("zenoh_config", "config_file")):
+    for name, key in (("mode", "mode"), ("connect", "connect"), ("listen", "listen"), ("zenoh_config", "config_file"),
+                      ("secure", "secure")):
         if getattr(args, name, None) is not None:
             nested.setdefault("zenoh", {})[key] = getattr(args, name)
     for text in args.assign:
@@ -262,6 +265,13 @@ def dispatch(args: argparse.Namespace) -> int:
         return _run(args, settings)
     if args.command == "up":
         from sims.supervisor import up
+
+        if settings.zenoh.secure is not None:  # before anything starts: one identity a process, each one's certificate
+            from sims.secure import SERVICES, check, refuse_composition
+
+            refuse_composition(settings.zenoh.secure if args.in_process else None)
+            absent = {"bridge": args.source == "none", "trainer": not args.trainer}
+            check(settings.zenoh.secure, [s for s in SERVICES if not absent.get(s)])
 
         if args.in_process:
             from sims.supervisor import up_in_process

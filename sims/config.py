@@ -33,6 +33,7 @@ from pydantic_settings import (
 from sims.errors import ConfigError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7457"
+DEFAULT_SECURE_ENDPOINT = "tls/127.0.0.1:7457"  # the lab's router on this host, with TLS
 
 
 class ZenohSettings(BaseModel):
@@ -47,6 +48,27 @@ class ZenohSettings(BaseModel):
     )
     listen: list[str] = Field(default_factory=list, description="endpoints to listen on")
     config_file: Path | None = Field(default=None, description="a zenoh JSON5 config, flags on top")
+    secure: Path | None = Field(
+        default=None,
+        description="the secure profile (--secure): the lab's certificate directory (deploy/secure/make-certs.sh); "
+        f"each service is then a TLS client of the lab's router (default {DEFAULT_SECURE_ENDPOINT}) under its own "
+        "identity, and the router's access control decides what it may write (docs/deploy.md)",
+    )
+
+    @model_validator(mode="after")
+    def _secure(self) -> "ZenohSettings":
+        if self.secure is None:
+            return self
+        if not (self.secure / "ca.pem").is_file():
+            raise ValueError(f"secure: no ca.pem in {self.secure} (make the lab's certificates with "
+                             "deploy/secure/make-certs.sh)")
+        if self.mode == "peer" and "mode" in self.model_fields_set:
+            raise ValueError("secure: peers would meet outside the router's access control; the secure profile "
+                             "runs every service as a client of the router")
+        plain = [e for e in self.connect if not e.startswith("tls/")]
+        if plain:
+            raise ValueError(f"secure: the router is reached over TLS only (tls/HOST:PORT), got {', '.join(plain)}")
+        return self
 
 
 class TrainerSettings(BaseModel):

@@ -3,23 +3,36 @@
 Liveliness, not a port probe: a container is healthy when its service's token is
 declared, i.e. its session is open and reaches the router. ``--mine`` narrows to
 instances on this host (the instance names start with the host name).
+
+Whose token it is: on the default profile, anyone's (any process on the bus can declare
+``sims/{ns}/alive/msf-arbiter/x``). On the secure profile the router accepts a service's
+token only from that service's identity (deploy/secure/router.json5), so a token another
+identity declares never reaches this probe. The probe declares no token of its own: it
+is not a service, and on the secure profile it shows the ``monitor`` identity.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 
+import zenoh
+
 from sims import keys
 from sims.config import Settings
-from sims.runtime import Node
+from sims.errors import ConfigError
+from sims.runtime import zenoh_config
 
 
 def main(settings: Settings, service: str, mine: bool = False, timeout_s: float = 2.0) -> int:
+    if not (math.isfinite(timeout_s) and timeout_s > 0):
+        raise ConfigError(f"--timeout must be a positive number of seconds (got {timeout_s})")
     host = os.uname().nodename
-    with Node(settings, "health", f"probe-{os.getpid()}") as node:
-        found = []
-        for reply in node.session.liveliness().get(keys.alive(node.ns, service, "*"), timeout=timeout_s):
+    zenoh.try_init_log_from_env()
+    found = []
+    with zenoh.open(zenoh_config(settings)) as session:
+        for reply in session.liveliness().get(keys.alive(settings.namespace, service, "*"), timeout=timeout_s):
             if reply.ok is None:
                 continue
             instance = str(reply.ok.key_expr).rsplit("/", 1)[-1]

@@ -36,9 +36,10 @@ from pydantic import BaseModel
 
 from sims import keys
 from sims.codec import decode, encode
-from sims.config import DEFAULT_ENDPOINT, Settings
+from sims.config import DEFAULT_ENDPOINT, DEFAULT_SECURE_ENDPOINT, Settings
 from sims.errors import ConfigError, DecodeError
 from sims.messages import Header, Stats
+from sims.secure import apply_tls, refuse_composition
 
 log = logging.getLogger("sims")
 
@@ -56,16 +57,25 @@ SLOW_STEPS_BACKOFF = 100  # after a slow step, this many quick ones before handl
 STOP_POLL_S = 0.25  # an idle worker wakes this often to see the stop event (each wake costs CPU)
 
 
-def zenoh_config(settings: Settings) -> zenoh.Config:
+def zenoh_config(settings: Settings, service: str | None = None) -> zenoh.Config:
     """zenoh.Config from settings: the config file first, flags on top.
 
     Peer mode (the default) on loopback: multicast scouting off; every peer connects to
     the well-known rendezvous endpoint and also tries to listen on it (whichever comes
     first holds it; failing to bind is not fatal), plus an ephemeral port, so that gossip
     scouting can connect the peers to each other directly.
+
+    The secure profile (``zenoh.secure``, see sims/secure.py): a client of the lab's
+    router over mutual TLS, showing ``service``'s identity; a router takes its TLS and
+    access control from its config file.
     """
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # read when the first session opens
     z = settings.zenoh
+    if z.secure is not None and z.mode == "router" and z.config_file is None:
+        raise ConfigError("setting 'zenoh.secure': the secure router takes its TLS and access control from "
+                          "--zenoh-config deploy/secure/router.json5")
+    if z.secure is not None and z.mode != "router":
+        z = z.model_copy(update={"mode": "client", "listen": [], "connect": z.connect or [DEFAULT_SECURE_ENDPOINT]})
     if z.config_file is not None:
         try:
             conf = zenoh.Config.from_file(str(z.config_file))
@@ -105,6 +115,10 @@ def zenoh_config(settings: Settings) -> zenoh.Config:
             # bounded queues drop is counted.
             conf.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
             conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(WAIT_BEFORE_DROP_US))
+        if z.secure is not None and z.mode != "router":
+            apply_tls(conf, z.secure, service)
+    except ConfigError:
+        raise
     except Exception as exc:
         raise ConfigError(f"zenoh settings rejected: {exc}") from None
     return conf
@@ -143,6 +157,7 @@ class Composition:
         self.freeze = freeze
 
     def __enter__(self) -> Composition:
+        refuse_composition(self.settings.zenoh.secure)
         zenoh.try_init_log_from_env()
         self.session = zenoh.open(zenoh_config(self.settings))
         return self
@@ -232,7 +247,7 @@ class Node:
             self.session = self.composition.session
         else:
             zenoh.try_init_log_from_env()
-            self.session = zenoh.open(zenoh_config(self.settings))
+            self.session = zenoh.open(zenoh_config(self.settings, self.service))
         self._declared.append(
             self.session.liveliness().declare_token(keys.alive(self.ns, self.service, self.instance))
         )

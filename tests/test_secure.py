@@ -1,23 +1,29 @@
-"""TLS between hosts and access control at the router, with the shipped configs
-(deploy/secure/): only msf-arbiter's identity may publish the scale, only bridge's may
-write the robot's set_scale; an unauthorised publisher's scale never reaches the
-bridge. Certificates are made in the test by deploy/secure/make-certs.sh."""
+"""The secure profile over real TLS sessions on loopback, with the shipped configs
+(deploy/secure/): the router's access control, rule by rule. For each key, every
+identity writes and an observer records whose writes got through: the identity the
+trust table (docs/deploy.md) names is let through, every other is refused by the router.
+Then the switch itself: ``sims up --secure`` runs the pipeline under those rules, and
+``sims health`` is not fooled by a token another identity declares. Certificates are
+made in the test by deploy/secure/make-certs.sh."""
 
 from __future__ import annotations
 
+import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
 
 from sims import keys
-from sims.codec import decode, encode
-from sims.messages import Header, Scale, Stats
-from tests.conftest import REPO, free_port
+from sims.codec import decode
+from sims.messages import Scale
+from tests.conftest import REPO, free_port, run_cli
 
 pytestmark = [
     pytest.mark.integration,
@@ -25,88 +31,256 @@ pytestmark = [
 ]
 
 SECURE = REPO / "deploy" / "secure"
-IDS = ["bridge", "msf-arbiter", "feature-extractor", "monitor", "dvrk-console", "intruder"]
-SET_SCALE = "0/console/teleop/set_scale/std_msgs::msg::dds_::Float64_/RIHS01_deadbeef"
+SERVICES = ["bridge", "feature-extractor", "intent-estimator", "msf-arbiter", "trainer"]
+# every identity of the lab CA: the services, the operator's tools, the robot side, and one
+# the router does not know
+IDS = [*SERVICES, "monitor", "dvrk-console", "intruder"]
+NS = "secure"
+SETTLE_S = 0.5  # a declaration reaches the router and the other sessions
+# the robot's set_scale as rmw_zenoh (domain, type, hash) and zenoh-bridge-ros2dds (bare, or
+# under the bridge's namespace) carry it: the console's and each teleop pair's
+SET_SCALE_KEYS = [
+    "0/console/teleop/set_scale/std_msgs::msg::dds_::Float64_/RIHS01_deadbeef",
+    "console/teleop/set_scale",
+    "0/MTML_PSM2/set_scale/std_msgs::msg::dds_::Float64_/RIHS01_deadbeef",
+    "dvrk1/MTMR_PSM1/set_scale",
+]
+ROBOT_TOPIC_KEYS = [
+    "0/MTML/measured_cp/geometry_msgs::msg::dds_::PoseStamped_/RIHS01_deadbeef",
+    "console/clutch",
+]
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("certs")
+    subprocess.run(["bash", str(SECURE / "make-certs.sh"), str(out), "127.0.0.1", *IDS], check=True,
+                   capture_output=True)
+    return out
+
+
+class Lab:
+    """The shipped secure router on a free loopback port, and TLS sessions to it made
+    from the shipped client template, one per identity."""
+
+    def __init__(self, certs: Path, tmp: Path) -> None:
+        self.certs, self.tmp = certs, tmp
+        self.port = free_port()
+        self.endpoint = f"tls/127.0.0.1:{self.port}"
+        router = (SECURE / "router.json5").read_text()
+        router = router.replace("/etc/sims/certs", str(certs)).replace("tls/0.0.0.0:7457", self.endpoint)
+        (tmp / "router.json5").write_text(router)
+        self.template = (SECURE / "client.json5").read_text().replace("/etc/sims/certs", str(certs))
+        self.sessions: list[zenoh.Session] = []
+        self._cached: dict[str, zenoh.Session] = {}
+        self.procs: list[subprocess.Popen] = []
+        self.router = self.start("router", "--zenoh-config", str(tmp / "router.json5"))
+        self.observer = self.open("monitor")  # a session apart from monitor's own writes
+
+    @property
+    def secure_args(self) -> list[str]:
+        return ["--secure", str(self.certs), "--connect", self.endpoint, "--namespace", NS]
+
+    def start(self, *argv: str) -> subprocess.Popen:
+        log = open(self.tmp / f"{len(self.procs)}-{argv[0]}.log", "wb")
+        p = subprocess.Popen([sys.executable, "-m", "sims", *argv], stdout=log, stderr=subprocess.STDOUT,
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.procs.append(p)
+        return p
+
+    def open(self, ident: str, certs: Path | None = None) -> zenoh.Session:
+        text = self.template.replace("IDENTITY", ident).replace("tls/ROUTER:7457", self.endpoint)
+        if certs is not None:
+            text = text.replace(str(self.certs), str(certs))
+        path = self.tmp / f"{ident}-{len(self.sessions)}.json5"
+        path.write_text(text)
+        conf = zenoh.Config.from_file(str(path))
+        conf.insert_json5("connect/timeout_ms", "10000")  # the router may still be starting
+        s = zenoh.open(conf)
+        self.sessions.append(s)
+        return s
+
+    def session(self, ident: str) -> zenoh.Session:
+        if ident not in self._cached:
+            self._cached[ident] = self.open(ident)
+        return self._cached[ident]
+
+    def close(self) -> None:
+        for s in self.sessions:
+            s.close()
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 @pytest.fixture
-def lab(tmp_path):
-    certs = tmp_path / "certs"
-    subprocess.run(["bash", str(SECURE / "make-certs.sh"), str(certs), "127.0.0.1", *IDS], check=True,
-                   capture_output=True)
-    port = free_port()
-    router = (SECURE / "router.json5").read_text()
-    router = router.replace("/etc/sims/certs", str(certs)).replace("tls/0.0.0.0:7457", f"tls/127.0.0.1:{port}")
-    (tmp_path / "router.json5").write_text(router)
-    client = (SECURE / "client.json5").read_text().replace("/etc/sims/certs", str(certs))
-    for ident in IDS:
-        text = client.replace("IDENTITY", ident).replace("tls/ROUTER:7457", f"tls/127.0.0.1:{port}")
-        (tmp_path / f"{ident}.json5").write_text(text)
-    return tmp_path
-
-
-def session(lab: Path, ident: str) -> zenoh.Session:
-    return zenoh.open(zenoh.Config.from_file(str(lab / f"{ident}.json5")))
-
-
-def test_only_the_arbiter_reaches_the_bridge_and_only_the_bridge_reaches_the_robot(lab) -> None:
-    ns = "secure"
-    procs = [subprocess.Popen([sys.executable, "-m", "sims", "router", "--zenoh-config", str(lab / "router.json5")],
-                              stderr=subprocess.PIPE)]
-    sessions: list[zenoh.Session] = []
+def lab(certs, tmp_path) -> Iterator[Lab]:
+    lab = Lab(certs, tmp_path)
     try:
-        time.sleep(1.0)
-        procs.append(subprocess.Popen([sys.executable, "-m", "sims", "run", "bridge", "--source", "sim",
-                                       "--zenoh-config", str(lab / "bridge.json5"), "--namespace", ns]))
-        monitor = session(lab, "monitor")
-        sessions.append(monitor)
-        bridge_stats: list[Stats] = []
-        seen_scales: list[bytes] = []
-        monitor.declare_subscriber(keys.stats(ns, "bridge", "**"), lambda s: bridge_stats.append(decode(s.payload.to_bytes(), Stats)))
-        monitor.declare_subscriber(keys.msf(ns), lambda s: seen_scales.append(s.payload.to_bytes()))
-        console = session(lab, "dvrk-console")
-        sessions.append(console)
-        robot_got: list[bytes] = []
-        console.declare_subscriber("0/console/teleop/set_scale/**", lambda s: robot_got.append(s.payload.to_bytes()))
-
-        end = time.monotonic() + 20
-        while not bridge_stats and time.monotonic() < end:
-            time.sleep(0.1)
-        assert bridge_stats, "the bridge reached the router over TLS"
-
-        def publish_scale(ident: str, msf: float, seconds: float = 1.5) -> None:
-            s = session(lab, ident)
-            sessions.append(s)
-            pub = s.declare_publisher(keys.msf(ns))
-            time.sleep(0.3)
-            for seq in range(int(seconds * 60)):
-                pub.put(encode(Scale(header=Header(seq=seq, stamp_ns=time.time_ns()), msf=msf, msf_left=msf, msf_right=msf)))
-                time.sleep(1 / 60)
-            time.sleep(1.2)  # the bridge's next stats
-
-        # a known identity that is not the arbiter, and an unknown one: denied
-        publish_scale("feature-extractor", 0.4)
-        publish_scale("intruder", 0.4)
-        assert not seen_scales, "nobody but the arbiter may publish the scale"
-        last = bridge_stats[-1].extra
-        assert last["msf"] == pytest.approx(0.2) and last["msf_stale"] == 1, last
-
-        # the arbiter's identity: allowed, and the bridge applies it
-        publish_scale("msf-arbiter", 0.35)
-        assert seen_scales
-        assert bridge_stats[-1].extra["msf"] == pytest.approx(0.35), bridge_stats[-1].extra
-
-        # the robot's set_scale: only the bridge identity may write it
-        for ident, value in (("feature-extractor", b"bad"), ("intruder", b"bad"), ("bridge", b"ok")):
-            s = session(lab, ident)
-            sessions.append(s)
-            time.sleep(0.3)
-            s.put(SET_SCALE, value)
-        time.sleep(0.5)
-        assert robot_got == [b"ok"]
+        yield lab
     finally:
-        for s in sessions:
-            s.close()
-        for p in reversed(procs):
-            p.terminate()
-            p.wait(timeout=10)
+        lab.close()
+
+
+def wait_for(cond: Callable[[], bool], timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return cond()
+
+
+def put_by_everyone(lab: Lab, key: str, expected: set[str]) -> set[str]:
+    """Every identity puts its name on ``key``; whose names reached the observer."""
+    got: list[str] = []
+    sub = lab.observer.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes().decode()))
+    for ident in IDS:
+        lab.session(ident)
+    time.sleep(SETTLE_S)
+    for ident in IDS:
+        lab.session(ident).put(key, ident.encode())
+    wait_for(lambda: expected <= set(got), 3.0)
+    time.sleep(0.3)  # a refused put would have arrived by now
+    sub.undeclare()
+    return set(got)
+
+
+def test_only_the_arbiter_writes_the_msf_and_an_unknown_identity_reads_nothing(lab) -> None:
+    key = keys.msf(NS)
+    heard_by_intruder: list[bytes] = []
+    # a session apart from the intruder's own writes (a session hears its own puts)
+    lab.open("intruder").declare_subscriber(key, lambda s: heard_by_intruder.append(s.payload.to_bytes()))
+    assert put_by_everyone(lab, key, {"msf-arbiter"}) == {"msf-arbiter"}
+    assert heard_by_intruder == [], "an identity the router does not know may not even subscribe"
+
+
+@pytest.mark.parametrize(("key", "writer"), [
+    (keys.kinematics(NS), "bridge"),
+    (keys.features(NS, "left"), "feature-extractor"),
+    (keys.intent(NS, "right", "fcm"), "intent-estimator"),
+    (keys.model(NS, "left"), "trainer"),
+], ids=["kinematics", "features", "intents", "models"])
+def test_only_the_pipelines_own_service_writes_its_output(lab, key, writer) -> None:
+    assert put_by_everyone(lab, key, {writer}) == {writer}
+
+
+def test_only_the_bridge_writes_the_robots_set_scale_and_the_console_its_topics(lab) -> None:
+    for key in SET_SCALE_KEYS:
+        assert put_by_everyone(lab, key, {"bridge"}) == {"bridge"}, key
+    for key in ROBOT_TOPIC_KEYS:
+        assert put_by_everyone(lab, key, {"dvrk-console"}) == {"dvrk-console"}, key
+
+
+def test_stats_under_a_service_name_only_from_that_service(lab) -> None:
+    for service in SERVICES:
+        assert put_by_everyone(lab, keys.stats(NS, service, "x"), {service}) == {service}, service
+
+
+def test_liveliness_tokens_under_a_service_name_only_from_that_service(lab) -> None:
+    tokens = [lab.session(ident).liveliness().declare_token(keys.alive(NS, service, ident))
+              for ident in IDS for service in SERVICES]
+    expected = {(s, s) for s in SERVICES}
+
+    def seen() -> set[tuple[str, str]]:
+        replies = lab.observer.liveliness().get(keys.alive_all(NS), timeout=1.0)
+        return {tuple(str(r.ok.key_expr).split("/")[-2:]) for r in replies if r.ok is not None}
+
+    wait_for(lambda: expected <= seen(), 5.0)
+    time.sleep(0.3)
+    assert seen() == expected
+    for t in tokens:
+        t.undeclare()
+
+
+def answers(lab: Lab, key: str, asker: zenoh.Session) -> set[str]:
+    replies = asker.get(key, timeout=1.5)
+    return {r.ok.payload.to_bytes().decode() for r in replies if r.ok is not None}
+
+
+@pytest.mark.parametrize(("key", "server"), [(keys.ctl(NS, "arbiter"), "msf-arbiter"), (keys.model(NS, "left"), "trainer")],
+                         ids=["arbiter-control", "trainer-models"])
+def test_only_the_arbiter_answers_its_control_key_and_the_trainer_its_models(lab, key, server) -> None:
+    for ident in IDS:
+        lab.session(ident).declare_queryable(key, lambda q, name=ident: q.reply(q.key_expr, name.encode()))
+    time.sleep(SETTLE_S)
+    assert answers(lab, key, lab.observer) == {server}
+
+
+def test_only_monitor_sends_the_arbiters_control_queries(lab) -> None:
+    key = keys.ctl(NS, "arbiter")
+    asked: list[str] = []
+
+    def on_query(q: zenoh.Query) -> None:
+        asked.append(q.payload.to_bytes().decode() if q.payload is not None else "")
+        q.reply(q.key_expr, b"ok")
+
+    lab.open("msf-arbiter").declare_queryable(key, on_query)  # apart from the arbiter's own asking session
+    for ident in IDS:
+        lab.session(ident)
+    time.sleep(SETTLE_S)
+    answered = {ident for ident in IDS
+                if any(r.ok is not None for r in lab.session(ident).get(key, payload=ident.encode(), timeout=1.0))}
+    assert set(asked) == {"monitor"} and answered == {"monitor"}, asked
+
+
+def test_a_certificate_of_another_ca_does_not_connect(lab, tmp_path) -> None:
+    foreign = tmp_path / "foreign"
+    subprocess.run(["bash", str(SECURE / "make-certs.sh"), str(foreign), "127.0.0.1", "msf-arbiter"], check=True,
+                   capture_output=True)
+    lab.session("monitor")  # the router is up
+    with pytest.raises(zenoh.ZError):
+        lab.open("msf-arbiter", certs=foreign)
+
+
+def test_health_is_not_fooled_by_a_token_of_another_identity(lab) -> None:
+    health = ["health", "msf-arbiter", "--timeout", "1.5", *lab.secure_args]
+    fake = lab.session("feature-extractor").liveliness().declare_token(keys.alive(NS, "msf-arbiter", "fake"))
+    lab.session("dvrk-console").liveliness().declare_token(keys.alive(NS, "msf-arbiter", "fake2"))
+    time.sleep(SETTLE_S)
+    r = run_cli(*health, timeout=60)
+    assert r.returncode == 1, r.stdout + r.stderr
+    real = lab.session("msf-arbiter").liveliness().declare_token(keys.alive(NS, "msf-arbiter", "real"))
+    time.sleep(SETTLE_S)
+    r = run_cli(*health, timeout=60)
+    assert r.returncode == 0 and "real" in r.stdout and "fake" not in r.stdout, r.stdout + r.stderr
+    fake.undeclare()
+    real.undeclare()
+
+
+def test_sims_up_secure_runs_the_pipeline_each_service_under_its_identity(lab) -> None:
+    scales: list[Scale] = []
+    lab.observer.declare_subscriber(keys.msf(NS), lambda s: scales.append(decode(s.payload.to_bytes(), Scale)))
+    up = lab.start("up", "--no-trainer", "--source", "sim", *lab.secure_args)
+    assert wait_for(lambda: len(scales) >= 30, 60), (lab.tmp / "1-up.log").read_text(errors="replace")
+    assert up.poll() is None
+    for service in ("msf-arbiter", "bridge"):
+        r = run_cli("health", service, *lab.secure_args, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+    # the MSF came from the arbiter, through the router that refuses every other writer
+    assert all(0.2 <= s.msf <= 0.4 for s in scales)
+
+
+def test_secure_profile_misconfigured_is_a_one_line_error(certs, tmp_path) -> None:
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    for name in ("ca.pem", "msf-arbiter.pem", "msf-arbiter-key.pem"):
+        shutil.copy(certs / name, partial / name)
+    cases = [
+        (["up", "--secure", str(partial)], "no certificate for identity 'bridge'"),
+        (["up", "--secure", str(certs), "--in-process"], "--in-process"),
+        (["run", "msf-arbiter", "--secure", str(certs), "--connect", "tcp/127.0.0.1:7457"], "TLS only"),
+        (["run", "msf-arbiter", "--secure", str(tmp_path / "none")], "no ca.pem"),
+        (["run", "msf-arbiter", "--secure", str(certs), "--mode", "peer"], "client of the router"),
+        (["router", "--secure", str(certs)], "deploy/secure/router.json5"),
+    ]
+    for argv, needle in cases:
+        r = run_cli(*argv, timeout=60)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, (argv, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0], (argv, r.stderr)
