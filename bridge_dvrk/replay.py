@@ -11,6 +11,7 @@ as written by ``sims sim --out``. An MCAP recording gives its kinematics channel
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -24,6 +25,7 @@ from sims.messages import ArmKinematics, Header, KinematicsFrame, Side
 JIGSAWS_COLUMNS = 76
 JIGSAWS_RATE_HZ = 30.0
 _BLOCK = 19
+log = logging.getLogger("sims")
 _OFFSETS = {"left_leader": 0, "right_leader": 19, "left_follower": 38, "right_follower": 57}
 
 
@@ -42,9 +44,11 @@ def _stamp_ns(k: int, rate_hz: float) -> int:
 def read_jigsaws(path: Path | str) -> list[KinematicsFrame]:
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode()
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not a JIGSAWS kinematics text file (byte {exc.start} is not UTF-8)") from None
     frames: list[KinematicsFrame] = []
     for lineno, line in enumerate(text.splitlines(), 1):
         if not line.strip():
@@ -93,9 +97,16 @@ def _is_float(s: str) -> bool:
     return True
 
 
-def write_recording(path: Path | str, frames: Iterable[KinematicsFrame]) -> int:
+def write_recording(path: Path | str, frames: Iterable[KinematicsFrame], overwrite: bool = False) -> int:
+    """A ``.kin`` recording; an existing file is kept unless ``overwrite``."""
+    try:
+        f = open(path, "wb" if overwrite else "xb")
+    except FileExistsError:
+        raise InputError(f"{path} exists: a recording is never overwritten (choose another name, or --force)") from None
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
     n = 0
-    with open(path, "wb") as f:
+    with f:
         for frame in frames:
             f.write(encode(frame))
             n += 1
@@ -109,16 +120,24 @@ def read_recording(path: Path | str) -> list[KinematicsFrame]:
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
     frames = []
-    unpacker = msgpack.Unpacker(raw=False, use_list=False)
+    unpacker = msgpack.Unpacker(raw=False, use_list=False, max_buffer_size=max(len(data), 1))
     unpacker.feed(data)
+    end = 0  # where the last whole frame ends
     try:
         for i, obj in enumerate(unpacker):
             try:
                 frames.append(validate(obj, KinematicsFrame))
             except DecodeError as exc:
                 raise InputError(f"{path}: frame {i}: {exc}") from None
+            end = unpacker.tell()
     except (msgpack.UnpackException, ValueError) as exc:
         raise InputError(f"{path}: not a SIMS recording ({type(exc).__name__})") from None
+    left = len(data) - end
+    if left:  # the last frame is cut off: a writer that did not finish
+        if not frames:
+            raise InputError(f"{path}: no complete frame (the file ends inside the first, after {len(data)} bytes)")
+        log.warning("%s: truncated after %d frames (the file ends inside a frame; its last %d bytes are skipped)",
+                    path, len(frames), left)
     if not frames:
         raise InputError(f"{path}: no frames")
     return frames

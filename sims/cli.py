@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -156,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="record a closed-loop simulated session (no Zenoh) to a .kin file")
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     _common(p, zenoh=False)
 
     p = sub.add_parser("record", help="record the namespace's messages to MCAP (opens in Foxglove)")
@@ -163,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keys", nargs="+", metavar="KEY", help="keys to record, relative to the namespace "
                    "(kinematics, intent/**) or full; default every key")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     _common(p)
 
     p = sub.add_parser("replay", help="republish an MCAP recording with its original timing")
@@ -179,6 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     ip = isub.add_parser("jigsaws", help="JIGSAWS kinematics files, one recording each")
     ip.add_argument("files", nargs="+", type=Path, help="JIGSAWS kinematics .txt files")
     ip.add_argument("--out", type=Path, required=True, help="directory for the .mcap files")
+    ip.add_argument("--force", action="store_true", help="overwrite recordings that exist in DIR")
     _common(ip, zenoh=False)
 
     p = sub.add_parser("topics", help="list, echo and measure the keys on the bus (like ros2 topic)")
@@ -252,7 +256,20 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+# flags that are a quantity above zero wherever they appear (a NaN, an inf or a negative
+# one is an error naming the flag, before anything starts)
+POSITIVE_FLAGS = {"duration": "--duration", "timeout": "--timeout", "rate": "--rate", "max_gap": "--max-gap"}
+
+
+def check_numbers(args: argparse.Namespace) -> None:
+    for name, flag in POSITIVE_FLAGS.items():
+        value = getattr(args, name, None)
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"{flag}: must be a finite number above 0 (got {value:g})")
+
+
 def dispatch(args: argparse.Namespace) -> int:
+    check_numbers(args)
     settings = settings_from_args(args)
     if args.command == "config":
         if args.json:
@@ -334,7 +351,7 @@ def dispatch(args: argparse.Namespace) -> int:
         from bridge_dvrk.replay import write_recording
         from sims.offline import closed_loop_sim
 
-        n = write_recording(args.out, closed_loop_sim(settings, args.duration))
+        n = write_recording(args.out, closed_loop_sim(settings, args.duration), overwrite=args.force)
         print(f"{n} frames -> {args.out}", file=sys.stderr)
         return 0
     if args.command == "study":
@@ -363,7 +380,7 @@ def _tools(args: argparse.Namespace, settings: Settings) -> int:
     if args.command == "record":
         from sims.recorder import record
 
-        print(record(settings, args.out, args.keys, args.duration).line(), file=sys.stderr)
+        print(record(settings, args.out, args.keys, args.duration, overwrite=args.force).line(), file=sys.stderr)
     elif args.command == "replay":
         from sims.replay import replay
 
@@ -373,7 +390,7 @@ def _tools(args: argparse.Namespace, settings: Settings) -> int:
     elif args.command == "import":
         from sims.importer import import_jigsaws
 
-        for done in import_jigsaws(args.files, args.out, settings.namespace):
+        for done in import_jigsaws(args.files, args.out, settings.namespace, overwrite=args.force):
             print(f"{done.source}: {done.frames} frames -> {done.out}", file=sys.stderr)
     elif args.command == "topics":
         from sims import topics

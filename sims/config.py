@@ -337,6 +337,8 @@ def load_settings(config_file: Path | str | None = None, **overrides: Any) -> Se
         raise ConfigError(_format(exc)) from None
     except (ValueError, OSError) as exc:  # TOML/JSON syntax errors from the file sources
         raise ConfigError(f"config file {path}: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"config file {path}: nested too deeply to be settings") from None
 
 
 def parse_assignment(text: str) -> tuple[str, Any]:

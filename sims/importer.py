@@ -14,7 +14,7 @@ from pathlib import Path
 from bridge_dvrk.replay import JIGSAWS_RATE_HZ, read_jigsaws
 from sims import keys
 from sims.errors import InputError
-from sims.recording import RecordingWriter
+from sims.recording import RecordingWriter, refuse_overwrite
 
 
 @dataclass(frozen=True)
@@ -24,17 +24,20 @@ class Imported:
     frames: int
 
 
-def import_jigsaws(files: list[Path], out_dir: Path, namespace: str) -> list[Imported]:
+def import_jigsaws(files: list[Path], out_dir: Path, namespace: str, overwrite: bool = False) -> list[Imported]:
     stems = [f.stem for f in files]
     if len(set(stems)) != len(stems):
         raise InputError("two input files have the same name: their recordings would overwrite each other")
+    existing = [out_dir / f"{s}.mcap" for s in stems if (out_dir / f"{s}.mcap").exists()]
+    if existing and not overwrite:  # before any is written: all or nothing
+        raise InputError(refuse_overwrite(existing[0], len(existing)))
     done = []
     key = keys.kinematics(namespace)
     for path in files:
         frames = read_jigsaws(path)  # every file is checked before its recording is written
         out = out_dir / f"{path.stem}.mcap"
         meta = {"source": str(path), "format": "jigsaws", "rate_hz": str(JIGSAWS_RATE_HZ)}
-        with RecordingWriter(out, namespace, meta) as writer:
+        with RecordingWriter(out, namespace, meta, overwrite=overwrite) as writer:
             for frame in frames:
                 writer.write(key, frame, frame.header.stamp_ns)
         done.append(Imported(path, out, len(frames)))

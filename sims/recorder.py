@@ -28,7 +28,7 @@ import sims
 from sims.config import Settings
 from sims.errors import DecodeError, InputError
 from sims.foxglove.channels import ViewChannels
-from sims.recording import RecordingWriter, write_settings_metadata
+from sims.recording import RecordingWriter, refuse_overwrite, write_settings_metadata
 from sims.runtime import Node, install_signal_handlers, instance_name
 from sims.topics import Sample, Tap, decode_any
 from sims.topics import key_patterns as topic_patterns
@@ -67,12 +67,12 @@ def _write(writer: RecordingWriter, views: ViewChannels, summary: RecordSummary,
 
 
 def record(settings: Settings, out: Path, key_patterns: list[str] | None = None,
-           duration_s: float | None = None, status: bool = True) -> RecordSummary:
+           duration_s: float | None = None, status: bool = True, overwrite: bool = False) -> RecordSummary:
     """Record until SIGINT/SIGTERM (or ``duration_s``); the file is always finished."""
     ns = settings.namespace
     patterns = topic_patterns(ns, key_patterns)
-    if Path(out).exists():
-        raise InputError(f"{out} exists: a recording is never overwritten (choose another name)")
+    if Path(out).exists() and not overwrite:
+        raise InputError(refuse_overwrite(out))
     summary = RecordSummary(Path(out))
     node = Node(settings, "recorder", instance_name())
     install_signal_handlers(node.stop)  # before anything: a signal now still finishes the file
@@ -84,7 +84,7 @@ def record(settings: Settings, out: Path, key_patterns: list[str] | None = None,
         "sims_version": sims.__version__,
     }
     views = ViewChannels(settings.msf_min, settings.msf_max, settings.arbiter_estimator)
-    with node, RecordingWriter(out, ns, metadata) as writer:
+    with node, RecordingWriter(out, ns, metadata, overwrite=overwrite) as writer:
         write_settings_metadata(writer, settings)
         tap = Tap(node, patterns)
         end = None if duration_s is None else started + duration_s

@@ -28,8 +28,10 @@ from pathlib import Path
 from typing import Any
 
 from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.summary import Summary
 from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel, ValidationError
 
@@ -93,15 +95,22 @@ def to_json(message: BaseModel) -> bytes:
 
 
 # writing ---------------------------------------------------------------------------
+def refuse_overwrite(path: Path | str, n: int = 1) -> str:
+    more = f" (and {n - 1} more)" if n > 1 else ""
+    return f"{path} exists{more}: a recording is never overwritten (choose another name, or --force)"
+
+
 class RecordingWriter:
     """An MCAP file being written: channels on first use, counts per key, periodic flush."""
 
     def __init__(self, path: Path | str, namespace: str, metadata: dict[str, str] | None = None,
-                 chunk_size: int = 1 << 20, flush_period_s: float = FLUSH_PERIOD_S) -> None:
+                 chunk_size: int = 1 << 20, flush_period_s: float = FLUSH_PERIOD_S, overwrite: bool = False) -> None:
         self.path = Path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")
+            self._file = open(self.path, "wb" if overwrite else "xb")  # x: fails if it exists, atomically
+        except FileExistsError:
+            raise InputError(refuse_overwrite(self.path)) from None
         except OSError as exc:
             raise InputError(f"cannot write {self.path}: {exc.strerror or exc}") from None
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
@@ -209,7 +218,15 @@ class Recorded:
 class RecordingReader:
     """A recording read front to back. Iterate :meth:`messages`; afterwards ``complete``
     says whether the file was finished, ``warnings`` what could not be read, ``counts``
-    how many messages each topic gave and ``topics`` each topic's schema name."""
+    how many messages each topic gave and ``topics`` each topic's schema name.
+
+    Damage is read around: a chunk that does not decompress or fails its CRC is
+    skipped; the channels and schemas are also taken from the summary at the end of the
+    file, so messages after a lost chunk that declared their channel still decode; a file
+    with no summary or footer (a recorder killed outright) is read as a stream up to
+    where it ends. What was recovered, out of how many when the summary says, is one
+    warning on the ``sims`` logger at the end of :meth:`messages` when something was
+    read; when nothing was, the caller's error says why (:meth:`why`)."""
 
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
@@ -218,6 +235,8 @@ class RecordingReader:
         self.counts: Counter[str] = Counter()
         self.warnings: list[str] = []
         self.complete = False
+        self.read = 0  # every message read, selected or not
+        self.total: int | None = None  # how many the summary says the file holds
         if not self.path.exists():
             raise InputError(f"input file not found: {self.path}")
         try:
@@ -235,40 +254,54 @@ class RecordingReader:
             return ns
         return next((n for t in self.topics if (n := keys.namespace_of(t))), None)
 
-    def _warn(self, text: str) -> None:
-        self.warnings.append(text)
-        log.warning("%s: %s", self.path, text)
+    def why(self) -> str:
+        """`` (what was wrong)`` for an error message, or nothing."""
+        return f" ({'; '.join(self.warnings)})" if self.warnings else ""
 
-    def _records(self) -> Iterator[Any]:
+    def _summary(self) -> Summary | None:
+        """The summary section (schemas, channels, statistics) if the file has a readable one."""
+        try:
+            with open(self.path, "rb") as f:
+                return make_reader(f).get_summary()
+        except Exception:  # noqa: BLE001 - no footer, a damaged one: read the stream alone
+            return None
+
+    def _records(self, damage: list[str]) -> Iterator[Any]:
         size = self.path.stat().st_size
         with open(self.path, "rb") as f:
             records = StreamReader(f, emit_chunks=True, record_size_limit=size).records
-            offset_hint = 0
-            while True:
-                try:
-                    record = next(records)
-                except StopIteration:
-                    return
-                except Exception as exc:  # noqa: BLE001 - damaged bytes raise many unrelated types
-                    n = sum(self.counts.values())
-                    if isinstance(exc, (EndOfFile, RecordLengthLimitExceeded)):
-                        # a record that claims more bytes than are left: the file was cut off
-                        self._warn(f"truncated after {n} messages (the file ends inside a record: "
-                                   "the recorder did not finish it)")
-                    else:
-                        self._warn(f"unreadable after {n} messages, at byte {f.tell()} of {size} "
-                                   f"({type(exc).__name__}); the rest is skipped")
-                    return
-                if isinstance(record, Chunk):
-                    offset_hint += 1
+            chunk = 0
+            bad_chunks: list[int] = []
+            try:
+                while True:
                     try:
-                        inner = breakup_chunk(record, validate_crc=True)
-                    except Exception as exc:  # noqa: BLE001 - a corrupt chunk: skip it, keep reading
-                        self._warn(f"chunk {offset_hint} is corrupt ({type(exc).__name__}): skipped")
-                        continue
-                    yield from inner
-                else:
-                    yield record
+                        record = next(records)
+                    except StopIteration:
+                        return
+                    except Exception as exc:  # noqa: BLE001 - damaged bytes raise many unrelated types
+                        if isinstance(exc, (EndOfFile, RecordLengthLimitExceeded)) or f.tell() >= size:
+                            # a record that claims more bytes than are left: the file was cut off
+                            damage.append(f"truncated after {self.read} messages: no index or footer "
+                                          "(the recorder did not finish the file), read as a stream")
+                        else:
+                            damage.append(f"unreadable after {self.read} messages, at byte {f.tell()} of {size} "
+                                          f"({type(exc).__name__}); the rest is skipped")
+                        return
+                    if isinstance(record, Chunk):
+                        chunk += 1
+                        try:
+                            inner = breakup_chunk(record, validate_crc=True)
+                        except Exception:  # noqa: BLE001 - a corrupt chunk: skip it, keep reading
+                            bad_chunks.append(chunk)
+                            continue
+                        yield from inner
+                    else:
+                        yield record
+            finally:
+                if bad_chunks:
+                    which = ", ".join(map(str, bad_chunks[:5])) + (", ..." if len(bad_chunks) > 5 else "")
+                    damage.insert(0, f"{len(bad_chunks)} corrupt chunk{'s' if len(bad_chunks) > 1 else ''} "
+                                     f"skipped (chunk {which} of {chunk})")
 
     def messages(self, select: Callable[[str], bool] | None = None, decode: bool = True,
                  views: bool = False) -> Iterator[Recorded]:
@@ -280,26 +313,41 @@ class RecordingReader:
         channels: dict[int, Channel] = {}
         models: dict[int, type[BaseModel] | None] = {}
         bad: Counter[str] = Counter()
-        for record in self._records():
+        damage: list[str] = []
+        summary = self._summary()
+        spare: dict[int, Channel] = dict(summary.channels) if summary else {}  # in case a chunk declaring one is lost
+        if summary is not None:
+            schemas.update(summary.schemas)
+            if summary.statistics is not None:
+                self.total = summary.statistics.message_count
+
+        def add_channel(record: Channel) -> None:
+            channels[record.id] = record
+            schema = schemas.get(record.schema_id)
+            self.topics[record.topic] = schema.name if schema else ""
+            model = keys.message_type(record.topic)
+            if schema is None or model is None or schema.name != schema_name(model):
+                model = None
+            models[record.id] = model
+
+        for record in self._records(damage):
             if isinstance(record, Schema):
                 schemas[record.id] = record
             elif isinstance(record, Channel):
-                channels[record.id] = record
-                schema = schemas.get(record.schema_id)
-                self.topics[record.topic] = schema.name if schema else ""
-                model = keys.message_type(record.topic)
-                if schema is None or model is None or schema.name != schema_name(model):
-                    model = None
-                models[record.id] = model
+                add_channel(record)
             elif isinstance(record, Metadata):
                 self.metadata[record.name] = dict(record.metadata)
             elif isinstance(record, Footer):
                 self.complete = True
             elif isinstance(record, Message):
                 channel = channels.get(record.channel_id)
+                if channel is None and record.channel_id in spare:
+                    add_channel(spare[record.channel_id])
+                    channel = channels[record.channel_id]
                 if channel is None:
                     bad["no channel"] += 1
                     continue
+                self.read += 1
                 if select is not None and not select(channel.topic):
                     continue
                 if not views and keys.relative(channel.topic).split("/")[0] == VIEW:
@@ -309,16 +357,22 @@ class RecordingReader:
                     model = models[record.channel_id]
                     try:
                         payload = model.model_validate_json(record.data) if model else json.loads(record.data)
-                    except (ValidationError, ValueError) as exc:
+                    except (ValidationError, ValueError, RecursionError) as exc:
                         if not bad:
                             first = str(exc).splitlines()[0]
-                            self._warn(f"{channel.topic}: a message does not match its schema ({first})")
+                            damage.append(f"{channel.topic}: a message does not match its schema ({first})")
                         bad[channel.topic] += 1
                         continue
                 self.counts[channel.topic] += 1
                 yield Recorded(channel.topic, record.log_time, record.publish_time, payload)
         if bad:
-            self._warn(f"skipped {sum(bad.values())} undecodable messages ({dict(bad)})")
+            damage.append(f"skipped {sum(bad.values())} undecodable messages ({dict(bad)})")
+        if damage:
+            of = f" of {self.total}" if self.total is not None else ""
+            share = f" ({100 * self.read / self.total:.0f} %)" if self.total else ""
+            self.warnings.append("; ".join(damage) + f"; recovered {self.read}{of} messages{share}")
+            if self.counts:  # else nothing came out: the caller's error carries it
+                log.warning("%s: %s", self.path, self.warnings[-1])
 
 
 def is_recording(path: Path | str) -> bool:
@@ -335,5 +389,5 @@ def read_kinematics(path: Path | str) -> list[KinematicsFrame]:
     reader = RecordingReader(path)
     frames = [r.message for r in reader.messages(lambda t: keys.message_type(t) is KinematicsFrame)]
     if not frames:
-        raise InputError(f"{path}: no kinematics frames in the recording")
+        raise InputError(f"{path}: no kinematics frames in the recording{reader.why()}")
     return frames

@@ -145,5 +145,6 @@ def replay(settings: Settings, path: Path, rate: float = 1.0, as_fast_as_possibl
     summary.warnings = len(reader.warnings)
     if summary.published == 0 and not summary.stopped:
         chosen = " ".join(key_patterns or []) or "any key"
-        raise InputError(f"{path}: no messages to replay ({chosen}; recorded: {', '.join(sorted(reader.topics)) or 'none'})")
+        raise InputError(f"{path}: no messages to replay ({chosen}; recorded: "
+                         f"{', '.join(sorted(reader.topics)) or 'none'}){reader.why()}")
     return summary

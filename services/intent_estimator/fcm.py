@@ -120,10 +120,14 @@ def load_model(path: Path | str | None = None) -> FcmModel:
             text = Path(path).read_text()
     except OSError as exc:
         raise InputError(f"cannot read model file {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"model file {path}: not JSON (byte {exc.start} is not UTF-8)") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(f"model file {path}: not JSON ({exc.msg}, line {exc.lineno})") from None
+    except RecursionError:
+        raise InputError(f"model file {path}: nested too deeply to be a model") from None
     try:
         return validate_model(data)
     except ModelRejected as exc:

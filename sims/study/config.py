@@ -149,6 +149,8 @@ def _read(path: Path) -> dict[str, Any]:
         raise ConfigError(f"study config not found: {path}") from None
     except (tomllib.TOMLDecodeError, OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"study config {path}: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"study config {path}: nested too deeply to be a study config") from None
 
 
 def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
