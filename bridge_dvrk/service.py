@@ -26,6 +26,7 @@ from sims.config import Settings
 from sims.errors import ConfigError, DecodeError
 from sims.messages import KinematicsFrame, Scale
 from sims.runtime import Composition, Node, install_signal_handlers, instance_name
+from sims.streams import new_source_id, with_source
 
 if TYPE_CHECKING:  # the ROS side (rosbags, scipy) loads only for the ROS sources
     from bridge_dvrk.assembler import FrameAssembler
@@ -89,6 +90,7 @@ def main(
     scale = ScaleInput(settings)
     recorded = read_frames(input_path) if source == "replay" else None  # a bad file fails before going live
     with Node(settings, "bridge", instance_name(source), composition) as node:
+        source_id = node.extra["source"] = new_source_id(source)
         node.subscribe(keys.msf(node.ns), Scale, scale.on_scale)
         pub = node.publisher(keys.kinematics(node.ns))
         if recorded is not None:
@@ -108,7 +110,7 @@ def main(
             node.serve_until(due)
             if frame is None:
                 continue
-            pub.put(encode(frame))
+            pub.put(encode(with_source(frame, source_id)))  # a new identity each start: see sims/streams.py
             node.published += 1
             node.extra.update(seq=frame.header.seq, msf=scale.msf, msf_stale=int(scale.stale(time.time_ns())))
             if frame.phase is not None:
@@ -182,6 +184,7 @@ def _ros_main(settings: Settings, source: str, duration_s: float | None, composi
             held.callback(node.session.liveliness().declare_token(token).undeclare)
         outs = [(node.publisher(scheme.data_key(t)), publisher_gid(zid, t)) for t in topics.set_scale]
         frames = node.publisher(keys.kinematics(node.ns))
+        source_id = node.extra["source"] = new_source_id(source)
         held_by = dict.fromkeys(("stale", "clutch", "nonfinite", "deadband", "rate"), 0)
         seq = sent = stale_frames = mismatches = 0
         mismatch: bool | None = None
@@ -198,7 +201,7 @@ def _ros_main(settings: Settings, source: str, duration_s: float | None, composi
             now_s, now_ns = time.monotonic(), time.time_ns()
             frame = assembler.frame(seq, now_ns, now_s)
             if frame is not None:
-                frames.put(encode(frame))
+                frames.put(encode(with_source(frame, source_id)))
                 node.published += 1
                 seq += 1
                 stale_frames += frame.stale

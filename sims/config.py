@@ -31,8 +31,10 @@ from pydantic_settings import (
 )
 
 from sims.errors import ConfigError
+from sims.messages import weights_problem
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7457"
+MSF_CEILING = 1.0  # msf_max at most 1: SIMS scales the hand's motion down, never up
 DEFAULT_SECURE_ENDPOINT = "tls/127.0.0.1:7457"  # the lab's router on this host, with TLS
 
 
@@ -74,7 +76,7 @@ class ZenohSettings(BaseModel):
 class TrainerSettings(BaseModel):
     """Data selection and acceptance for the online trainer (see docs/trainer.md)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     min_points: int = Field(default=300, ge=10, description="samples a buffer needs (5 s at 60 Hz)")
     max_points: int = Field(default=1800, ge=10, description="a buffer that never varies is discarded here")
@@ -188,6 +190,7 @@ class Settings(BaseSettings):
         env_nested_delimiter="__",
         extra="forbid",
         validate_default=True,
+        allow_inf_nan=False,  # every number finite: inf and NaN are errors naming the setting
     )
 
     namespace: str = Field(default="default", pattern=r"^[A-Za-z0-9_\-]+$")
@@ -220,7 +223,8 @@ class Settings(BaseSettings):
 
     # MSF
     msf_min: float = Field(default=0.2, gt=0)
-    msf_max: float = Field(default=0.4, gt=0)
+    msf_max: float = Field(default=0.4, gt=0, le=MSF_CEILING,
+                           description=f"at most {MSF_CEILING:g}: the tool never moves more than the hand")
     msf_init: float | None = Field(default=None, description="MSF before the first sample; default msf_min")
     w_min: float = Field(default=0.05, ge=0, description="ramp rate at zero confidence (MSF/s)")
     w_max: float = Field(default=0.5, ge=0, description="ramp rate at full confidence (MSF/s)")
@@ -228,6 +232,10 @@ class Settings(BaseSettings):
     failsafe_rate: float = Field(default=0.5, gt=0, description="ramp down with no fresh intent (MSF/s)")
     dt_max_s: float = Field(default=0.1, gt=0, description="longest step a single sample may ramp")
     arbiter_estimator: str = Field(default="fcm", description="which estimator drives the MSF")
+    seq_window: int = Field(
+        default=1000, ge=1, le=1_000_000,
+        description="a fresh stream's seq may run this far ahead; further behind is a source restart",
+    )
 
     # models and their lifecycle (calibration, the online trainer)
     user: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_\-]+$", description="profile to start from")
@@ -254,12 +262,9 @@ class Settings(BaseSettings):
     @field_validator("weights")
     @classmethod
     def _weights(cls, v: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
-        if v is None:
-            return v
-        if any(w < 0 for w in v):
-            raise ValueError("weights must be non-negative")
-        if sum(v) <= 0:
-            raise ValueError("weights must not all be zero")
+        problem = None if v is None else weights_problem(v)
+        if problem:
+            raise ValueError(problem)
         return v
 
     @model_validator(mode="after")

@@ -25,6 +25,10 @@ def intent_any_arm(ns: str, impl: str) -> str:
     return f"{_ns(ns)}/intent/*/{impl}"
 
 
+def intent_any_impl(ns: str, arm: str) -> str:
+    return f"{_ns(ns)}/intent/{arm}/*"
+
+
 def intent_all(ns: str) -> str:
     return f"{_ns(ns)}/intent/*/*"
 

@@ -22,6 +22,21 @@ Vec3 = tuple[float, float, float]
 Rot9 = tuple[float, float, float, float, float, float, float, float, float]
 Unit = Annotated[float, Field(ge=0.0, le=1.0)]
 
+# A source's identity: letters, digits and ``._-`` (see sims/streams.py); "" when unknown
+SourceId = Annotated[str, Field(max_length=96, pattern=r"^[A-Za-z0-9_.\-]*$")]
+WEIGHT_MAX = 1000.0  # late-fusion weights: only their ratios matter; the ceiling keeps sums finite
+WEIGHT_SUM_MIN = 1e-6
+
+
+def weights_problem(weights: tuple[float, ...]) -> str | None:
+    """Why ``weights`` are not valid late-fusion weights (None if they are): the one
+    definition, used by the model files, the settings' override and the hot swap."""
+    if any(not (0.0 <= w <= WEIGHT_MAX) for w in weights):  # NaN fails the comparison too
+        return f"weights must each lie in [0, {WEIGHT_MAX:g}]"
+    if sum(weights) < WEIGHT_SUM_MIN:
+        return "weights must not all be zero"
+    return None
+
 
 class Message(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
@@ -31,6 +46,9 @@ class Header(Message):
     seq: int = Field(ge=0, description="seq of the source kinematics frame")
     stamp_ns: int = Field(ge=0, description="source stamp of that frame, ns since the epoch")
     schema_version: Literal[1] = SCHEMA_VERSION
+    source: SourceId = Field(
+        default="", description="identity of the kinematics source (a bridge instance); '' when unknown"
+    )
 
 
 class Side(Message):
@@ -97,7 +115,13 @@ def _strictly_increasing(values: tuple[float, float, float]) -> bool:
 
 
 class FcmModel(Message):
-    """Three 1-D FCM models (one per feature), centres sorted fine < neutral < coarse."""
+    """Three 1-D FCM models (one per feature), centres sorted fine < neutral < coarse.
+
+    Valid: m > 1 and finite; weights each in [0, WEIGHT_MAX], not all zero (fused scores
+    are normalised by their sum, so they are unit values for any such weights); every
+    centre in [0, 1], the features' range, strictly increasing. The one definition of a
+    valid model: model files, the settings' overrides, the trainer and the hot swap all
+    validate through it (``services/intent_estimator/fcm.validate_model``)."""
 
     version: int = Field(ge=0)
     m: float = Field(gt=1.0)
@@ -107,12 +131,15 @@ class FcmModel(Message):
 
     @model_validator(mode="after")
     def _check(self) -> FcmModel:
-        if any(w < 0 for w in self.weights) or sum(self.weights) <= 0:
-            raise ValueError("weights must be non-negative and not all zero")
+        problem = weights_problem(self.weights)
+        if problem:
+            raise ValueError(problem)
         missing = {"f1", "f2", "f3"} - set(self.centers)
         if missing:
             raise ValueError(f"centers missing {sorted(missing)}")
         for name, c in self.centers.items():
+            if not all(0.0 <= x <= 1.0 for x in c):
+                raise ValueError(f"centers.{name} must lie in [0, 1], the features' range")
             if not _strictly_increasing(c):
                 raise ValueError(f"centers.{name} must be distinct and sorted fine < neutral < coarse")
         return self

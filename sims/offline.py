@@ -47,14 +47,26 @@ class Pipeline:
         self.arbiter = MsfArbiter(RampParams.from_settings(settings))
 
     def step(self, frame: KinematicsFrame) -> list[Row]:
+        # what each live service does with a frame, in its order, on the frames' clock:
+        # the extractor drops stale, out-of-range and refused frames, the estimator an
+        # estimate that breaks its contract, the arbiter what its rule refuses
         if frame.stale:
             return []
         h = frame.header
         partial = []
         for arm in ARMS:
-            f1, f2, f3 = self.extractors[arm].update(frame)
-            scores, label, confidence = self.estimators[arm].estimate(f1, f2, f3)
-            self.arbiter.update(arm, h.seq, h.stamp_ns, label, confidence, h.stamp_ns)
+            extractor = self.extractors[arm]
+            if extractor.admit(frame, h.stamp_ns) is not None:
+                continue
+            f1, f2, f3 = extractor.update(frame)
+            estimate = self.estimators[arm].checked(f1, f2, f3)
+            if estimate is None:
+                continue
+            scores, label, confidence = estimate
+            refused = self.arbiter.rejected
+            self.arbiter.update(arm, h.seq, h.stamp_ns, label, confidence, h.stamp_ns, h.source)
+            if self.arbiter.rejected != refused:
+                continue  # live, a refused intent gives no scale either
             partial.append((arm, f1, f2, f3, scores, label, confidence))
         msf = self.arbiter.msf
         t = h.stamp_ns * 1e-9

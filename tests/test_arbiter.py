@@ -509,3 +509,128 @@ def test_an_arm_running_ahead_does_not_change_the_output():
     in_step = [("left", 0, 2), ("right", 0, 2), ("left", 1, 2), ("right", 1, 0), ("left", 2, 2), ("right", 2, 0)]
     ahead = [("left", 0, 2), ("right", 0, 2), ("left", 1, 2), ("left", 2, 2), ("right", 1, 0), ("right", 2, 0)]
     assert run(ahead) == run(in_step)
+
+
+# ---------------------------------------------------------------- seq and source (sims/streams.py)
+# Each intent below is coarse at full confidence: +0.5/60 = +0.0083333 an arm on its first
+# (nominal dt) sample, +0.5 * dt after; applied limit 1.0 * dt. One arm only, so the
+# applied MSF follows the arm while the limit allows.
+
+
+def _coarse(a, seq, t_ms, source=None, arm="left"):
+    extra = () if source is None else (source,)
+    return a.update(arm, seq, t_ms * MS, COARSE, 1.0, t_ms * MS, *extra)
+
+
+def test_an_arm_back_from_stale_starts_afresh_with_a_lower_seq():
+    # before: the arm kept its last seq for good, so a restarted source (seq from 0 again)
+    # was refused for as long as the old one had run
+    a = arb()
+    for k in range(50):
+        _coarse(a, 1000 + k, 10 * k)  # a source that has been up for a while
+    # the source restarts: silent for 0.3 s > stale 0.25 s, then seq 0 again
+    a.tick(790 * MS)  # failing safe meanwhile
+    before = a.msf
+    o = _coarse(a, 0, 800)
+    assert o is not None and o.seq == 0 and not o.failsafe
+    # afresh: nominal dt, from the applied MSF: arm = min(arm, applied) + 0.5/60
+    assert o.msf_left == pytest.approx(before + 0.5 / 60, abs=1e-12)
+    assert _coarse(a, 1, 816) is not None  # and its seqs go on from there
+    assert a.rejected == 0
+
+
+def test_a_seq_far_below_the_last_is_a_source_restart_even_while_fresh():
+    a = arb(seq_window=100)
+    for k in range(5):
+        _coarse(a, 5000 + k, 10 * k)
+    msf, applied = a.arms["left"].msf, a.msf
+    o = _coarse(a, 3, 50)  # 5004 - 3 > 100: the source restarted its count
+    assert o is not None and a.rejected == 0
+    # afresh: nominal dt (not the 10 ms stamp difference): +0.5/60 from min(arm, applied)
+    assert o.msf_left == pytest.approx(min(msf, applied) + 0.5 / 60, abs=1e-12)
+    # a seq a little below the last is out of order, not a restart
+    assert _coarse(a, 3 - 1, 60) is None and a.reason == "out_of_order"
+
+
+def test_one_message_at_seq_2_62_does_not_disable_the_arm():
+    # before: accepted, then every later intent (seq < 2^62) was refused for the whole run
+    a = arb()
+    for k in range(10):
+        _coarse(a, k, 16 * k)
+    assert _coarse(a, 2**62, 160) is None  # far above while fresh: refused
+    assert a.reason == "seq_jump" and a.rejected == 1
+    before = a.msf
+    o = _coarse(a, 10, 176)
+    assert o is not None and o.msf > before  # the real stream goes on
+    # arriving while the arm is stale it is taken afresh, and the real seqs (far below it)
+    # then restart the arm: still not disabled
+    a.tick(1000 * MS)
+    assert _coarse(a, 2**62, 1000) is not None
+    assert _coarse(a, 11, 1016) is not None and _coarse(a, 12, 1032) is not None
+
+
+def test_a_spoofed_stream_far_ahead_cannot_hold_the_msf():
+    # a coarse stream at seq 1e9 interleaved with the surgeon's fine one: the spoof is
+    # refused at every message, the fine stream ramps the MSF down to msf_min
+    a = arb(msf_init=0.4)
+    for k in range(40):
+        a.update("left", k, k * 16 * MS, FINE, 1.0, k * 16 * MS)
+        assert a.update("left", 10**9 + k, k * 16 * MS + 1, COARSE, 1.0, k * 16 * MS + 1) is None
+    assert a.rejected == 40 and a.reason == "seq_jump"
+    # fine at full confidence: 0.5/s over 39 x 16 ms (+ a first nominal step) > 0.2
+    assert a.msf == pytest.approx(0.2)
+
+
+def test_a_second_source_is_refused_while_the_first_is_fresh_then_followed():
+    a = arb()
+    assert _coarse(a, 0, 0, "bridge-a") is not None
+    assert a.source == "bridge-a"
+    assert _coarse(a, 500, 10, "bridge-b") is None
+    assert a.reason == "second_source" and a.sources.announce  # the first refusal: log it
+    assert _coarse(a, 501, 20, "bridge-b") is None and not a.sources.announce  # logged once
+    assert _coarse(a, 1, 16, "bridge-a") is not None  # the first goes on
+    # bridge-a silent for longer than the stale timeout: bridge-b is followed, afresh
+    o = _coarse(a, 502, 300, "bridge-b")
+    assert o is not None and a.source == "bridge-b" and o.source == "bridge-b"
+    assert _coarse(a, 2, 310, "bridge-a") is None and a.reason == "second_source"
+    assert a.rejected == 3
+
+
+def test_a_new_source_restarts_both_arms():
+    a = arb(rate_limit=10.0)
+    _coarse(a, 100, 0, "a", "left")
+    _coarse(a, 100, 0, "a", "right")
+    # the new source (seq 0, after a 0.3 s silence): the first arm waits for no one
+    o = _coarse(a, 0, 300, "b", "left")
+    assert o is not None and o.seq == 0
+    # the other arm too starts afresh at seq 0 (a seq not after its old 100)
+    o = _coarse(a, 0, 300, "b", "right")
+    assert o is not None and a.rejected == 0
+
+
+sourced_ev = st.tuples(
+    st.sampled_from(["left", "right"]),
+    st.sampled_from(["next", "dup", "far_ahead", "far_below"]),
+    st.sampled_from(["a", "b", ""]),
+    st.integers(0, 400),  # local clock advance, ms
+    st.integers(0, 2),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.one_of(sourced_ev, tick_ev), max_size=80))
+def test_property_bounds_under_restarts_jumps_and_sources(events):
+    a = MsfArbiter(P)
+    seq, now = 0, 0
+    for ev in events:
+        if ev[0] == "tick":
+            now += ev[1] * MS
+            o = a.tick(now)
+        else:
+            arm, how, source, dnow, label = ev
+            seq = {"next": seq + 1, "dup": seq, "far_ahead": seq + 2**62, "far_below": 0}[how]
+            now += dnow * MS
+            o = a.update(arm, seq, now, label, 1.0, now, source)
+        if o is not None:
+            _in_bounds(o)
+        assert math.isfinite(a.msf) and P.msf_min <= a.msf <= P.msf_max

@@ -153,8 +153,9 @@ def test_fuse_uniform_weights():
 def test_fuse_non_uniform_weights_change_the_label():
     u = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0))
     scores, label, conf = fuse(u, (3.0, 1.0, 1.0))
-    # scores = (1/3)(3, 2, 0) = (1, 2/3, 0); label 0; conf = 3 / 5 = 0.6
-    assert scores == pytest.approx((1.0, 2 / 3, 0.0))
+    # scores = (3, 2, 0) / (3 + 1 + 1) = (0.6, 0.4, 0); label 0; conf = 3 / 5 = 0.6
+    # (the paper's (1/3) sum would give (1, 2/3, 0): the same label, a score of 1 at the edge)
+    assert scores == pytest.approx((0.6, 0.4, 0.0))
     assert label == 0
     assert conf == pytest.approx(0.6)
 
@@ -163,10 +164,10 @@ def test_fuse_fractional():
     u = ((0.2, 0.3, 0.5), (0.6, 0.3, 0.1), (0.1, 0.1, 0.8))
     w = (0.5, 0.2, 0.3)
     scores, label, conf = fuse(u, w)
-    # score0 = (0.5*0.2 + 0.2*0.6 + 0.3*0.1)/3 = (0.10 + 0.12 + 0.03)/3 = 0.25/3
-    # score1 = (0.15 + 0.06 + 0.03)/3 = 0.24/3
-    # score2 = (0.25 + 0.02 + 0.24)/3 = 0.51/3
-    assert scores == pytest.approx((0.25 / 3, 0.24 / 3, 0.51 / 3), abs=1e-12)
+    # sum of weights = 1: score0 = 0.5*0.2 + 0.2*0.6 + 0.3*0.1 = 0.10 + 0.12 + 0.03 = 0.25
+    # score1 = 0.15 + 0.06 + 0.03 = 0.24
+    # score2 = 0.25 + 0.02 + 0.24 = 0.51
+    assert scores == pytest.approx((0.25, 0.24, 0.51), abs=1e-12)
     assert label == 2
     # conf = 0.51 / (0.5 + 0.2 + 0.3) = 0.51
     assert conf == pytest.approx(0.51, abs=1e-12)
@@ -175,8 +176,8 @@ def test_fuse_fractional():
 def test_fuse_zero_weight_ignores_feature():
     u = ((0.0, 0.0, 1.0), (0.8, 0.2, 0.0), (0.6, 0.4, 0.0))
     scores, label, conf = fuse(u, (0.0, 1.0, 1.0))
-    # scores = (1/3)(1.4, 0.6, 0) ; label 0 ; conf = 1.4 / 2 = 0.7
-    assert scores == pytest.approx((1.4 / 3, 0.6 / 3, 0.0))
+    # scores = (1.4, 0.6, 0) / 2 = (0.7, 0.3, 0); label 0; conf = 1.4 / 2 = 0.7
+    assert scores == pytest.approx((0.7, 0.3, 0.0))
     assert label == 0
     assert conf == pytest.approx(0.7)
 
@@ -277,12 +278,12 @@ def test_fcm_estimator_hand_computed():
 
 def test_fcm_estimator_overrides_and_step():
     est = FcmEstimator(good_model(), m=3.0, weights=(0.0, 0.0, 1.0))
-    # only f3 counts: f3 = 0.6 on its coarse centre -> label 2, conf 1; score2 = 1/3
+    # only f3 counts: f3 = 0.6 on its coarse centre -> label 2, conf 1; score2 = 1 / 1 = 1
     feat = Features(header=Header(seq=4, stamp_ns=10), arm="right", f1=0.0, f2=0.0, f3=0.6)
     intent = est.step(feat)
     assert isinstance(intent, Intent)
     assert (intent.label, intent.confidence, intent.impl, intent.arm) == (2, 1.0, "fcm", "right")
-    assert intent.scores == pytest.approx((0.0, 0.0, 1 / 3))
+    assert intent.scores == pytest.approx((0.0, 0.0, 1.0))
     assert intent.header == feat.header and intent.model_version == 3
     Intent.model_validate(intent.model_dump())
 

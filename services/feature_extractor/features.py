@@ -10,6 +10,12 @@ Each feature is normalised to [0, 1]; small = fine, large = coarse.
 
 v and d come from the same side (leader by default: the follower's motion is scaled
 by the MSF, so computing on it would feed the MSF back into its own input).
+
+A frame is admitted first (:meth:`FeatureExtractor.admit`, live and offline alike): by
+the seq and source rule of ``sims/streams.py`` (a restart of the stream starts the
+velocity filter and the f3 window afresh), and only if every number in it is within
+``KINEMATICS_LIMIT`` (1e3 m, m/s): no dVRK moves near that, and within it no feature
+can overflow to inf or NaN (an input of 1e308 would).
 """
 
 from __future__ import annotations
@@ -19,8 +25,11 @@ from collections import deque
 from dataclasses import dataclass
 
 from sims.messages import Features, KinematicsFrame, Side
+from sims.streams import NEXT, RESTART, StreamGate
 
 EPS = 1e-9
+KINEMATICS_LIMIT = 1e3  # |x| of any position (m), rotation entry or velocity (m/s)
+OUT_OF_RANGE = "out_of_range"
 
 Vec = tuple[float, float, float]
 
@@ -50,6 +59,29 @@ class FeatureParams:
     window: int = 30
     fd_alpha: float = 0.5
     velocity_source: str = "leader"
+    stale_timeout_s: float = 0.25
+    seq_window: int = 1000
+
+
+def _side_in_range(side: Side, limit: float = KINEMATICS_LIMIT) -> bool:
+    for x in side.position:
+        if not -limit <= x <= limit:  # NaN fails too
+            return False
+    for x in side.rotation:
+        if not -limit <= x <= limit:
+            return False
+    if side.velocity is not None:
+        for x in side.velocity:
+            if not -limit <= x <= limit:
+                return False
+    return True
+
+
+def frame_in_range(frame: KinematicsFrame) -> bool:
+    """Every number of both arms, leader and follower, within KINEMATICS_LIMIT."""
+    return all(
+        _side_in_range(a.leader) and _side_in_range(a.follower) for a in (frame.left, frame.right)
+    )
 
 
 class _Velocity:
@@ -82,13 +114,32 @@ class FeatureExtractor:
     def __init__(self, arm: str, params: FeatureParams | None = None) -> None:
         self.arm = arm
         self.params = params or FeatureParams()
-        self._vel_left = _Velocity(self.params.fd_alpha)
-        self._vel_right = _Velocity(self.params.fd_alpha)
+        self.gate = StreamGate(self.params.stale_timeout_s, self.params.seq_window)
+        self.starts = 0  # streams begun: the first, then each restart
         self._leader = self.params.velocity_source == "leader"
         self._is_left = arm == "left"
+        self._fresh_state()
+
+    def _fresh_state(self) -> None:
+        self._vel_left = _Velocity(self.params.fd_alpha)
+        self._vel_right = _Velocity(self.params.fd_alpha)
         n = self.params.window + 1  # t-N .. t inclusive
         self._diff: deque[float] = deque(maxlen=n)
         self._total: deque[float] = deque(maxlen=n)
+
+    def admit(self, frame: KinematicsFrame, now_ns: int) -> str | None:
+        """None if ``frame`` may be turned into features (call :meth:`update` next), else
+        why not: OUT_OF_RANGE or a refusal of the seq and source rule. ``now_ns``: the
+        arrival clock live, the frame's stamp offline."""
+        if not frame_in_range(frame):
+            return OUT_OF_RANGE
+        h = frame.header
+        verdict = self.gate.check(h.source, h.seq, now_ns)
+        if verdict == RESTART:
+            self._fresh_state()  # a new stream (or the first): nothing of an old one carries over
+            self.starts += 1
+            return None
+        return None if verdict == NEXT else verdict
 
     def update(self, frame: KinematicsFrame) -> tuple[float, float, float]:
         # both arms' speeds for f3; this arm's velocity and tool axis for f1, f2
@@ -126,5 +177,7 @@ class FeatureExtractor:
                 window=settings.window,
                 fd_alpha=settings.fd_alpha,
                 velocity_source=settings.velocity_source,
+                stale_timeout_s=settings.stale_timeout_s,
+                seq_window=settings.seq_window,
             ),
         )

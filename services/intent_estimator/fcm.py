@@ -7,9 +7,13 @@ Membership of x in cluster j (closed form):
 
 x exactly on a centre has membership 1 there. Late fusion over the three features:
 
-    score_j    = (1/3) sum_i w_i u_ij
+    score_j    = sum_i w_i u_ij / sum_i w_i      (the paper: (1/3) sum_i w_i u_ij)
     label      = argmax_j score_j                (0 fine, 1 neutral, 2 coarse)
-    confidence = sum_i w_i u_i,label / sum_i w_i
+    confidence = sum_i w_i u_i,label / sum_i w_i = score_label
+
+The paper's 1/3 is 1 / sum_i w_i for its weights 1, 1, 1; normalising by the weights'
+sum keeps every score a unit value (the scores sum to 1) for any valid weights, and
+changes neither the label nor the confidence.
 """
 
 from __future__ import annotations
@@ -78,21 +82,22 @@ def memberships_batch(x: np.ndarray, centers, m: float) -> np.ndarray:  # noqa: 
 def fuse(
     u: tuple[tuple[float, float, float], ...], weights: tuple[float, float, float]
 ) -> tuple[tuple[float, float, float], int, float]:
-    """Late fusion: (scores, label, confidence)."""
+    """Late fusion: (scores, label, confidence). Each score lies in [0, 1] for valid
+    weights (each in [0, WEIGHT_MAX], sum > 0): its numerator is at most the sum."""
     w1, w2, w3 = weights
     u1, u2, u3 = u
+    total = w1 + w2 + w3
     scores = (
-        (w1 * u1[0] + w2 * u2[0] + w3 * u3[0]) / 3.0,
-        (w1 * u1[1] + w2 * u2[1] + w3 * u3[1]) / 3.0,
-        (w1 * u1[2] + w2 * u2[2] + w3 * u3[2]) / 3.0,
+        (w1 * u1[0] + w2 * u2[0] + w3 * u3[0]) / total,
+        (w1 * u1[1] + w2 * u2[1] + w3 * u3[1]) / total,
+        (w1 * u1[2] + w2 * u2[2] + w3 * u3[2]) / total,
     )
     label = 0
     if scores[1] > scores[label]:
         label = 1
     if scores[2] > scores[label]:
         label = 2
-    confidence = (w1 * u1[label] + w2 * u2[label] + w3 * u3[label]) / (w1 + w2 + w3)
-    return scores, label, confidence
+    return scores, label, scores[label]
 
 
 def validate_model(data: dict | FcmModel) -> FcmModel:

@@ -3,12 +3,20 @@
 Models hot-swap: a model published on ``sims/{ns}/model/{arm}`` is validated again and
 replaces the current one between two samples (the swap runs on the same worker thread
 as estimation, so no sample sees half a model); a rejected one is counted and the last
-good model stays. At start the estimator asks the model key's queryable (the trainer)
-for the current model, so a late or restarted estimator does not wait for a refit.
+good model stays. A model is taken only as the next version of the current one (the
+trainer numbers each arm's models one by one): a model far ahead (version 1e9) is
+refused (``model_version``), so one message can neither take over nor lock out the
+trainer's later refits. At start the estimator asks the model key's queryable (the
+trainer) for the model after its own, and after each one it gets, the next, so a late
+or restarted estimator catches up at once, one version at a time, without a refit.
+
+An estimate that breaks the estimator contract is dropped (``invalid_estimate``, logged
+once), never sent.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 
@@ -32,23 +40,37 @@ class Estimating:
         self.arm = arm
         self.swaps = 0
         self.rejected = 0
+        self.reason: str | None = None  # why the last offer was refused, if it was counted
+        self._warned_version = False
 
     def offer(self, update: ModelUpdate) -> bool:
-        """Swap to the update's model if it is for this arm, newer, and valid."""
-        if update.arm != self.arm or update.model.version <= self.estimator.model_version:
+        """Swap to the update's model if it is for this arm, the next version (current
+        + 1) and valid. An older or the same version is ignored (the trainer's answer
+        at start may be the model in use); one further ahead is refused and counted."""
+        self.reason = None
+        current = self.estimator.model_version
+        version = update.model.version
+        if update.arm != self.arm or version <= current or not self.estimator.uses_model:
+            return False
+        if version != current + 1:
+            self.rejected += 1
+            self.reason = "model_version"
+            if not self._warned_version:  # one line, not one per spoofed message
+                self._warned_version = True
+                log.warning("estimator %s: model v%d refused: the next version is v%d", self.arm, version, current + 1)
             return False
         try:
-            model = validate_model(update.model)
+            swapped = self.estimator.with_model(validate_model(update.model))
         except ModelRejected as exc:
             self.rejected += 1
-            log.warning("estimator %s: model v%d rejected: %s", self.arm, update.model.version, exc)
+            self.reason = "model_rejected"
+            log.warning("estimator %s: model v%d rejected: %s", self.arm, version, exc)
             return False
-        swapped = self.estimator.with_model(model)
         if swapped is None:
             return False
         self.estimator = swapped
         self.swaps += 1
-        log.info("estimator %s: now on model v%d", self.arm, model.version)
+        log.info("estimator %s: now on model v%d", self.arm, version)
         return True
 
 
@@ -65,11 +87,19 @@ def main(settings: Settings, arm: str, impl: str, duration_s: float | None = Non
         last: list[Intent] = []
         estimated = [0]
 
+        warned = [False]
+
         def on_features(features: Features) -> Intent | None:
             if features.arm != arm:
                 node.drop("wrong_arm")
                 return None
             intent = state.estimator.step(features)
+            if intent is None:
+                node.drop("invalid_estimate")
+                if not warned[0]:
+                    warned[0] = True
+                    log.error("estimator %s/%s: an estimate not sent: %s", arm, impl, state.estimator.problem)
+                return None
             last[:] = [intent]
             estimated[0] += 1
             return intent
@@ -79,12 +109,13 @@ def main(settings: Settings, arm: str, impl: str, duration_s: float | None = Non
                 node.extra.update(label=LABELS[last[0].label], confidence=round(last[0].confidence, 3))
             node.extra["features"] = estimated[0]
 
-        def on_model(update: ModelUpdate) -> None:
-            before = state.rejected
-            state.offer(update)
-            if state.rejected != before:
-                node.drop("model_rejected")
+        def on_model(update: ModelUpdate, answered: bool = False) -> None:
+            swapped = state.offer(update)
+            if state.reason is not None:
+                node.drop(state.reason)
             note()
+            if swapped and answered:
+                ask_next()  # the trainer may hold a newer one still: catch up
 
         node.subscribe(keys.model(ns, arm), ModelUpdate, on_model)
 
@@ -97,7 +128,12 @@ def main(settings: Settings, arm: str, impl: str, duration_s: float | None = Non
                 reason = exc.reason  # the name `exc` is gone once this block ends
                 node.call_soon(lambda: node.drop(reason))
                 return
-            node.call_soon(lambda: on_model(update))
+            node.call_soon(lambda: on_model(update, answered=True))
+
+        def ask_next() -> None:
+            # the model after ours: the trainer answers with exactly that one, if it has it
+            after = json.dumps({"after": state.estimator.model_version})
+            node.session.get(keys.model(ns, arm), on_reply, payload=after, timeout=1.0)
 
         # the current model, now: whoever serves the model key (the trainer) answers.
         # Asked again shortly after, in case the trainer was not yet discovered.
@@ -106,7 +142,7 @@ def main(settings: Settings, arm: str, impl: str, duration_s: float | None = Non
         def ask() -> float | None:
             if next(asks, None) is None:
                 return math.inf  # asked enough: this timer need not wake again
-            node.session.get(keys.model(ns, arm), on_reply, timeout=1.0)
+            ask_next()
             return None
 
         ask()

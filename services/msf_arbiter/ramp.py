@@ -13,6 +13,12 @@ Applied MSF = max over the arms whose intent is fresh (the paper's OR rule), mov
 toward that target by at most ``rate_limit * dt``. With no fresh intent at all, it
 ramps down to msf_min at ``failsafe_rate``. It is never NaN and never out of bounds:
 an intent with a non-finite confidence or an unknown label is rejected.
+
+Seq and source (``sims/streams.py`` states the rule): the arbiter follows one source;
+each arm's intents must come in seq order. An arm that was stale, or whose source
+restarted its count (a seq far below the last), starts afresh; a second source while
+the followed one is fresh, a seq far above the last, a duplicate or an intent out of
+order is refused, and never moves the MSF. ``reason`` names the last refusal.
 """
 
 from __future__ import annotations
@@ -20,6 +26,8 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+
+from sims.streams import OUT_OF_ORDER, RESTART, SECOND_SOURCE, SEQ_JUMP, SourceGate, seq_verdict
 
 ARMS = ("left", "right")
 HISTORY = 64  # frames an arm's intents may run ahead of the other's
@@ -39,6 +47,7 @@ class RampParams:
     stale_timeout_s: float = 0.25
     dt_max_s: float = 0.1
     nominal_dt_s: float = 1.0 / 60.0
+    seq_window: int = 1000
 
     @classmethod
     def from_settings(cls, s) -> RampParams:  # noqa: ANN001
@@ -53,6 +62,7 @@ class RampParams:
             stale_timeout_s=s.stale_timeout_s,
             dt_max_s=s.dt_max_s,
             nominal_dt_s=1.0 / s.rate_hz,
+            seq_window=s.seq_window,
         )
 
 
@@ -84,6 +94,10 @@ class Output:
     msf_left: float
     msf_right: float
     failsafe: bool
+    source: str = ""
+
+
+INVALID = "invalid"  # unknown arm or label, non-finite confidence
 
 
 @dataclass
@@ -101,6 +115,16 @@ class MsfArbiter:
         # apart) is recomputed from the same base, so arrival order cannot matter
         self._base: tuple[int, int | None, float] = (-1, None, self.msf)
         self.rejected = 0
+        self.reason: str | None = None  # why the last rejected intent was rejected
+        self.sources = SourceGate(p.stale_timeout_s)
+
+    @property
+    def source(self) -> str:
+        return self.sources.source or ""
+
+    def _reject(self, reason: str) -> None:
+        self.rejected += 1
+        self.reason = reason
 
     def _clamp(self, x: float) -> float:
         p = self.params
@@ -110,23 +134,39 @@ class MsfArbiter:
         # (written out in update and _emit, which run per intent)
         return arm.seen_ns is not None and now_ns - arm.seen_ns <= self._stale_ns
 
-    def update(self, arm: str, seq: int, stamp_ns: int, label: int, confidence: float, now_ns: int) -> Output | None:
+    def update(self, arm: str, seq: int, stamp_ns: int, label: int, confidence: float, now_ns: int,
+               source: str = "") -> Output | None:
         """Apply one intent; return the new output once every fresh arm has reached ``seq``."""
         p = self.params
         state = self.arms.get(arm)
         if state is None or label not in (FINE, NEUTRAL, COARSE) or not math.isfinite(confidence):
-            self.rejected += 1
-            return None
-        if state.stamp_ns is not None and seq <= state.seq:
-            self.rejected += 1  # duplicate or out of order: ramps only move forward
+            self._reject(INVALID)
             return None
         stale_ns = self._stale_ns
-        if state.seen_ns is None or now_ns - state.seen_ns > stale_ns:  # not fresh
-            # an arm coming back after going stale restarts from what was applied before
-            # this seq (not above it, and not from another arm's update of the same seq)
+        fresh = state.seen_ns is not None and now_ns - state.seen_ns <= stale_ns
+        if source != self.sources.source:
+            # another source: refused while an arm of the followed one is fresh; else it
+            # is followed from now on, and every arm starts afresh (none is fresh)
+            if self.sources.admit(source, now_ns) == SECOND_SOURCE:
+                self._reject(SECOND_SOURCE)
+                return None
+            self._base = (-1, self._out_stamp_ns, self.msf)
+            fresh = False
+        if fresh and state.stamp_ns is not None:
+            verdict = seq_verdict(state.seq, seq, p.seq_window)
+            if verdict in (SEQ_JUMP, OUT_OF_ORDER):
+                self._reject(verdict)  # ramps only move forward, and one step at a time
+                return None
+            fresh = verdict != RESTART
+        if not fresh:
+            # an arm coming back after going stale (or after its source restarted its
+            # count) starts afresh: its seqs anew, and from what was applied before this
+            # seq (not above it, and not from another arm's update of the same seq)
             applied = self._base[2] if self._base[0] == seq else self.msf
             state.msf = min(state.msf, applied)
             state.stamp_ns = None
+            state.seq = -1
+            state.history.clear()
         if state.stamp_ns is None:
             dt = p.nominal_dt_s
         else:
@@ -137,6 +177,7 @@ class MsfArbiter:
             msf = state.msf + step if label == COARSE else state.msf - step
             state.msf = min(max(msf, p.msf_min), p.msf_max)
         state.seq, state.stamp_ns, state.seen_ns = seq, stamp_ns, now_ns
+        self.sources.seen_ns = now_ns  # the followed source is fresh while an arm is
         state.history.append((seq, state.msf))
         for other in self.arms.values():
             if other is not state and other.seq < seq and other.seen_ns is not None and now_ns - other.seen_ns <= stale_ns:
@@ -162,7 +203,7 @@ class MsfArbiter:
         self.msf = min(max(prev_msf + min(max(target - prev_msf, -limit), limit), p.msf_min), p.msf_max)
         self._out_stamp_ns, self._out_seen_ns = stamp_ns, now_ns
         return Output(seq, stamp_ns, self.msf, self.arms["left"].msf if left is None else left,
-                      self.arms["right"].msf if right is None else right, False)
+                      self.arms["right"].msf if right is None else right, False, self.source)
 
     def next_tick_s(self, now_ns: int, tick_s: float) -> float:
         """Seconds until :meth:`tick` has something to do: while an arm is fresh, until
@@ -192,4 +233,4 @@ class MsfArbiter:
         return self._output(max(seq, 0), now_ns, True)
 
     def _output(self, seq: int, stamp_ns: int, failsafe: bool) -> Output:
-        return Output(seq, stamp_ns, self.msf, self.arms["left"].msf, self.arms["right"].msf, failsafe)
+        return Output(seq, stamp_ns, self.msf, self.arms["left"].msf, self.arms["right"].msf, failsafe, self.source)

@@ -7,6 +7,11 @@ Several estimators may run per arm; the arbiter follows the one named by
 ``arbiter_estimator`` and counts the others as shadow. ``sims ctl arbiter --estimator
 NAME`` switches it at run time through the queryable on ``sims/{ns}/ctl/arbiter``
 (a JSON request ``{"estimator": NAME}``; an unknown name is answered with an error).
+
+Each arm's intents come on their own key: an intent whose payload names the other arm
+is dropped (``wrong_arm``). What the seq and source rule refuses is dropped under its
+reason (``second_source``, ``seq_jump``, ``out_of_order``); a second source is also
+logged, once, in one line.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from sims import keys
 from sims.config import Settings
 from sims.messages import Header, Intent, Scale
 from sims.runtime import Composition, Node, Percentiles, instance_name
+from sims.streams import SECOND_SOURCE, announce_second_source
 
 log = logging.getLogger("sims.arbiter")
 
@@ -59,7 +65,7 @@ class EstimatorChoice:
 def to_scale(out: Output) -> Scale:
     # the arbiter's own bounded, finite output: no need to validate it again
     return Scale.model_construct(
-        header=Header.model_construct(seq=out.seq, stamp_ns=out.stamp_ns, schema_version=1),
+        header=Header.model_construct(seq=out.seq, stamp_ns=out.stamp_ns, schema_version=1, source=out.source),
         msf=out.msf,
         msf_left=out.msf_left,
         msf_right=out.msf_right,
@@ -90,20 +96,26 @@ def main(settings: Settings, duration_s: float | None = None, composition: Compo
                 out = last[0]
                 node.extra.update(msf=round(out.msf, 4), msf_left=round(out.msf_left, 4),
                                   msf_right=round(out.msf_right, 4), failsafe=int(out.failsafe))
-            node.extra.update(latency_us_p50=latency.p(0.5), latency_us_p99=latency.p(0.99))
+            node.extra.update(latency_us_p50=latency.p(0.5), latency_us_p99=latency.p(0.99), source=arbiter.source)
 
-        def on_intent(intent: Intent) -> None:
+        def on_intent(arm: str, intent: Intent) -> None:
+            if intent.arm != arm:
+                node.drop("wrong_arm")  # the payload must say what its key says
+                return None
             if intent.impl != choice.name:
                 node.extra["shadow"] += 1  # another estimator, running beside: not a drop
                 return None
             before = arbiter.rejected
+            h = intent.header
             out = arbiter.update(
                 # staleness by arrival, not by when this thread got to it: a stalled
                 # worker must not make fresh intents look stale
-                intent.arm, intent.header.seq, intent.header.stamp_ns, intent.label, intent.confidence, node.rx_ns
+                arm, h.seq, h.stamp_ns, intent.label, intent.confidence, node.rx_ns, h.source
             )
             if arbiter.rejected != before:
-                node.drop("out_of_order")
+                node.drop(arbiter.reason or "rejected")
+                if arbiter.reason == SECOND_SOURCE:
+                    announce_second_source(log, "msf-arbiter", node.ns, arbiter.sources, h.source)
             publish(out)
             return None
 
@@ -116,7 +128,8 @@ def main(settings: Settings, duration_s: float | None = None, composition: Compo
             else:
                 query.reply_err(text)
 
-        node.subscribe(keys.intent_all(node.ns), Intent, on_intent)
+        for arm in ("left", "right"):
+            node.subscribe(keys.intent_any_impl(node.ns, arm), Intent, lambda i, arm=arm: on_intent(arm, i))
         node.queryable(keys.ctl(node.ns, "arbiter"), on_ctl)
         node.before_stats(report)
         # the fail-safe needs no faster clock than 50 Hz; the output rate follows the input.

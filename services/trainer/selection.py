@@ -42,6 +42,10 @@ class SequenceBuffer:
     def __len__(self) -> int:
         return len(self._rows)
 
+    def reset(self) -> None:
+        """Drop the samples of an unfinished sequence (its stream ended)."""
+        self._rows = []
+
     def add(self, f1: float, f2: float, f3: float) -> np.ndarray | None:
         """Add a sample; return a finished sequence (n, 3) when this one completes it."""
         if not (math.isfinite(f1) and math.isfinite(f2) and math.isfinite(f3)):
