@@ -72,6 +72,7 @@ class Lab:
         (tmp / "router.json5").write_text(router)
         self.template = (SECURE / "client.json5").read_text().replace("/etc/sims/certs", str(certs))
         self.sessions: list[zenoh.Session] = []
+        self.held: list[object] = []  # declared entities live as long as the lab (a dropped token is undeclared)
         self._cached: dict[str, zenoh.Session] = {}
         self.procs: list[subprocess.Popen] = []
         self.router = self.start("router", "--zenoh-config", str(tmp / "router.json5"))
@@ -100,12 +101,17 @@ class Lab:
         self.sessions.append(s)
         return s
 
+    def hold(self, thing: object) -> object:
+        self.held.append(thing)
+        return thing
+
     def session(self, ident: str) -> zenoh.Session:
         if ident not in self._cached:
             self._cached[ident] = self.open(ident)
         return self._cached[ident]
 
     def close(self) -> None:
+        self.held.clear()
         for s in self.sessions:
             s.close()
         for p in reversed(self.procs):
@@ -155,7 +161,7 @@ def test_only_the_arbiter_writes_the_msf_and_an_unknown_identity_reads_nothing(l
     key = keys.msf(NS)
     heard_by_intruder: list[bytes] = []
     # a session apart from the intruder's own writes (a session hears its own puts)
-    lab.open("intruder").declare_subscriber(key, lambda s: heard_by_intruder.append(s.payload.to_bytes()))
+    lab.hold(lab.open("intruder").declare_subscriber(key, lambda s: heard_by_intruder.append(s.payload.to_bytes())))
     assert put_by_everyone(lab, key, {"msf-arbiter"}) == {"msf-arbiter"}
     assert heard_by_intruder == [], "an identity the router does not know may not even subscribe"
 
@@ -207,7 +213,7 @@ def answers(lab: Lab, key: str, asker: zenoh.Session) -> set[str]:
                          ids=["arbiter-control", "trainer-models"])
 def test_only_the_arbiter_answers_its_control_key_and_the_trainer_its_models(lab, key, server) -> None:
     for ident in IDS:
-        lab.session(ident).declare_queryable(key, lambda q, name=ident: q.reply(q.key_expr, name.encode()))
+        lab.hold(lab.session(ident).declare_queryable(key, lambda q, name=ident: q.reply(q.key_expr, name.encode())))
     time.sleep(SETTLE_S)
     assert answers(lab, key, lab.observer) == {server}
 
@@ -220,7 +226,7 @@ def test_only_monitor_sends_the_arbiters_control_queries(lab) -> None:
         asked.append(q.payload.to_bytes().decode() if q.payload is not None else "")
         q.reply(q.key_expr, b"ok")
 
-    lab.open("msf-arbiter").declare_queryable(key, on_query)  # apart from the arbiter's own asking session
+    lab.hold(lab.open("msf-arbiter").declare_queryable(key, on_query))  # apart from the arbiter's asking session
     for ident in IDS:
         lab.session(ident)
     time.sleep(SETTLE_S)
@@ -240,22 +246,20 @@ def test_a_certificate_of_another_ca_does_not_connect(lab, tmp_path) -> None:
 
 def test_health_is_not_fooled_by_a_token_of_another_identity(lab) -> None:
     health = ["health", "msf-arbiter", "--timeout", "1.5", *lab.secure_args]
-    fake = lab.session("feature-extractor").liveliness().declare_token(keys.alive(NS, "msf-arbiter", "fake"))
-    lab.session("dvrk-console").liveliness().declare_token(keys.alive(NS, "msf-arbiter", "fake2"))
+    for ident in ("feature-extractor", "dvrk-console", "monitor", "intruder"):
+        lab.hold(lab.session(ident).liveliness().declare_token(keys.alive(NS, "msf-arbiter", f"fake-{ident}")))
     time.sleep(SETTLE_S)
     r = run_cli(*health, timeout=60)
     assert r.returncode == 1, r.stdout + r.stderr
-    real = lab.session("msf-arbiter").liveliness().declare_token(keys.alive(NS, "msf-arbiter", "real"))
+    lab.hold(lab.session("msf-arbiter").liveliness().declare_token(keys.alive(NS, "msf-arbiter", "real")))
     time.sleep(SETTLE_S)
     r = run_cli(*health, timeout=60)
     assert r.returncode == 0 and "real" in r.stdout and "fake" not in r.stdout, r.stdout + r.stderr
-    fake.undeclare()
-    real.undeclare()
 
 
 def test_sims_up_secure_runs_the_pipeline_each_service_under_its_identity(lab) -> None:
     scales: list[Scale] = []
-    lab.observer.declare_subscriber(keys.msf(NS), lambda s: scales.append(decode(s.payload.to_bytes(), Scale)))
+    lab.hold(lab.observer.declare_subscriber(keys.msf(NS), lambda s: scales.append(decode(s.payload.to_bytes(), Scale))))
     up = lab.start("up", "--no-trainer", "--source", "sim", *lab.secure_args)
     assert wait_for(lambda: len(scales) >= 30, 60), (lab.tmp / "1-up.log").read_text(errors="replace")
     assert up.poll() is None
@@ -284,3 +288,20 @@ def test_secure_profile_misconfigured_is_a_one_line_error(certs, tmp_path) -> No
         assert r.returncode == 2 and "Traceback" not in r.stderr, (argv, r.stderr)
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and needle in lines[0], (argv, r.stderr)
+
+
+def test_the_default_profile_trusts_anyone_on_the_bus(bus) -> None:
+    """For contrast, what docs/deploy.md says of the default profile: any session that
+    reaches the bus writes the MSF and fools ``sims health``."""
+    from sims.runtime import zenoh_config
+
+    got: list[bytes] = []
+    with zenoh.open(zenoh_config(bus.settings())) as stranger, zenoh.open(zenoh_config(bus.settings())) as listener:
+        held = [listener.declare_subscriber(keys.msf(bus.namespace), lambda s: got.append(s.payload.to_bytes())),
+                stranger.liveliness().declare_token(keys.alive(bus.namespace, "msf-arbiter", "stranger"))]
+        time.sleep(SETTLE_S)
+        stranger.put(keys.msf(bus.namespace), b"any scale")
+        r = run_cli("health", "msf-arbiter", *bus.args, timeout=60)
+        assert wait_for(lambda: got == [b"any scale"], 3.0)
+        del held
+    assert r.returncode == 0 and "stranger" in r.stdout, r.stdout + r.stderr
