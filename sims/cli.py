@@ -414,6 +414,9 @@ def _tools(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def _run(args: argparse.Namespace, settings: Settings) -> int:
+    from sims.supervisor import follow_parent
+
+    follow_parent()  # a child of `sims up` dies with it, even when it is killed outright
     if args.service == "feature-extractor":
         from services.feature_extractor.service import main as run
         run(settings, args.arm, args.duration)

@@ -3,7 +3,9 @@
 Services are found by their liveliness tokens (so one that is up but silent shows, and
 one that died is marked gone); each row shows its rates (from successive stats), drops
 and why, per-step compute time, and what it reports (label, MSF). Below the table: the
-current label and MSF per arm, from the intent and msf keys themselves.
+current label and MSF per arm, from the intent and msf keys themselves, and which
+estimator drives the MSF (what the arbiter's stats say it follows, so a switch with
+``sims ctl arbiter`` shows).
 """
 
 from __future__ import annotations
@@ -40,10 +42,11 @@ class Row:
 
 @dataclass
 class View:
-    impl: str
+    impl: str  # the estimator whose intents are shown: the one the arbiter says it follows
     rows: dict[str, Row] = field(default_factory=dict)
     intent: dict[str, Intent] = field(default_factory=dict)
     scale: Scale | None = None
+    driving: str | None = None  # as the arbiter's stats say; None until they arrive
 
     def _row(self, service: str, instance: str) -> Row:
         name = f"{service}/{instance}"
@@ -57,6 +60,11 @@ class View:
             self._row(parts[3], "/".join(parts[4:])).alive = alive
 
     def on_stats(self, s: Stats) -> None:
+        if s.service == "msf-arbiter" and isinstance(s.extra.get("estimator"), str):
+            self.driving = s.extra["estimator"]
+            if self.driving != self.impl:  # switched (sims ctl arbiter): follow it
+                self.impl = self.driving
+                self.intent.clear()
         row = self._row(s.service, s.instance)
         before = row.stats
         if before is not None and s.uptime_s > before.uptime_s:
@@ -94,7 +102,9 @@ class View:
             label = f"{LABELS[i.label]} ({i.confidence:.2f})" if i else "-"
             arms.append(f"{arm}: {label}  MSF {_num(own, '.3f')}")
         applied = "-" if self.scale is None else f"{self.scale.msf:.3f}" + ("  FAILSAFE" if self.scale.failsafe else "")
-        line = Text("   ".join(arms) + f"   applied MSF {applied}   (estimator {self.impl})")
+        driven = (f"MSF driven by estimator {self.driving}" if self.driving is not None
+                  else f"estimator {self.impl}: the setting, no arbiter stats yet")
+        line = Text("   ".join(arms) + f"   applied MSF {applied}   ({driven})")
         return Group(t, line)
 
 
@@ -112,7 +122,7 @@ def top(settings: Settings, once: bool = False, duration_s: float | None = None,
     with node:
         ns = node.ns
         node.subscribe(keys.stats_all(ns), Stats, view.on_stats)
-        node.subscribe(keys.intent_any_arm(ns, view.impl), Intent, view.on_intent)
+        node.subscribe(keys.intent_all(ns), Intent, view.on_intent)  # filtered: the estimator may switch
         node.subscribe(keys.msf(ns), Scale, view.on_scale)
         assert node.session is not None
 

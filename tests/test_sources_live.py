@@ -1,0 +1,162 @@
+"""Sequence and source identity, live: real services as processes over real Zenoh on
+loopback. A restarted bridge and a second replay are back to fresh scales within 2 s;
+hostile seqs and a payload naming the wrong arm are refused and counted; a second
+source in the namespace is refused with one line."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+
+from sims import keys
+from sims.codec import encode
+from sims.messages import Header, Intent, KinematicsFrame
+from sims.runtime import Node
+from tests.conftest import run_cli
+from tests.test_faults import HANG_S, Timed, in_bounds, new_instance
+from tests.test_live import PIPELINE, Watch, _children
+
+pytestmark = pytest.mark.integration
+
+RECOVERY_S = 2.0  # what the docs promise
+
+
+def _fresh_after(watch: Timed, t0: float) -> float | None:
+    """Stamp (wall clock, s) of the first fresh scale from a frame stamped after ``t0``."""
+    return next((t for t, s in zip(watch.scale_times, watch.scales) if not s.failsafe and t > t0), None)
+
+
+def _stat(watch: Watch, service: str):  # noqa: ANN202
+    return next((s for s in watch.stats.values() if s.service == service), None)
+
+
+def test_a_restarted_bridge_is_back_to_fresh_scales_within_2s(bus) -> None:
+    # before: the arbiter kept each arm's last seq for good; the new bridge counts from 0
+    # again, so its intents were refused for as long as the old bridge had been up
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Timed(node)
+        up = bus.start("up", "--no-trainer", "--seed", "2")
+        assert watch.wait_for(lambda: len(watch.stats) >= 6, 30), sorted(watch.stats)
+        # up long enough (4 s) that the old rule would take longer than 2 s to recover
+        assert watch.wait_for(lambda: (_stat(watch, "bridge").extra.get("seq", 0) if _stat(watch, "bridge") else 0) > 240, 30)
+        assert watch.wait_for(lambda: _fresh_after(watch, time.time() - 0.5) is not None, 10)
+        before = set(watch.stats)
+        old_source = _stat(watch, "bridge").extra.get("source")
+        pids = [pid for pid, cmd in _children(up.pid).items() if " bridge " in cmd]
+        assert pids, _children(up.pid)
+        for pid in pids:  # hangs, then dies: its last intents go stale before the restart
+            os.kill(pid, signal.SIGSTOP)
+        watch.serve(HANG_S)
+        for pid in pids:
+            os.kill(pid, signal.SIGKILL)
+        assert watch.wait_for(lambda: new_instance(watch, "bridge", before) is not None, 15)
+        back = new_instance(watch, "bridge", before)
+        assert watch.wait_for(lambda: _fresh_after(watch, back) is not None, 5), "fresh scales from the new bridge"
+        assert _fresh_after(watch, back) - back < RECOVERY_S
+        new = [s for k, s in watch.stats.items() if k.startswith("bridge/") and k not in before][0]
+        assert new.extra.get("source") not in (None, old_source)  # a new identity
+        in_bounds(watch)
+        up.send_signal(signal.SIGINT)
+        up.wait(timeout=10)
+
+
+def test_the_same_recording_replayed_twice_gives_fresh_scales_both_times(bus, tmp_path) -> None:
+    # before: the second replay's seqs (0, 1, ...) were not after the first's last one:
+    # 0 fresh scales the second time
+    recording = tmp_path / "run.kin"
+    r = run_cli("sim", "--duration", "3", "--seed", "5", "--out", str(recording))
+    assert r.returncode == 0, r.stderr
+    n = 3 * 60
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Timed(node)
+        for argv in PIPELINE:
+            bus.start(*argv)
+        assert watch.wait_for(lambda: len(watch.stats) >= 5, 30), sorted(watch.stats)
+        frames: list[float] = []
+        node.subscribe(keys.kinematics(node.ns), KinematicsFrame, lambda f: frames.append(f.header.stamp_ns * 1e-9))
+        for attempt in range(2):
+            n0, k0 = len(watch.scales), len(frames)
+            replay = bus.start("run", "bridge", "--source", "replay", "--input", str(recording))
+            assert watch.wait_for(lambda: replay.poll() is not None, 30)
+            watch.serve(0.5)
+            assert len(frames) - k0 == n, (attempt, len(frames) - k0)
+            fresh = [(t, s) for t, s in zip(watch.scale_times[n0:], watch.scales[n0:]) if not s.failsafe]
+            assert len({s.header.seq for _, s in fresh}) >= 0.9 * n, (attempt, len(fresh))
+            # fresh from the replay's first frame on (its stamp: when it was published)
+            assert fresh[0][0] - frames[k0] < RECOVERY_S
+            watch.serve(0.5)  # the arms go stale between the two replays
+        in_bounds(watch)
+
+
+def _intent(seq: int, label: int, stamp_ns: int, arm: str = "left", source: str = "bridge-x") -> bytes:
+    src = {"source": source} if "source" in Header.model_fields else {}  # (none before the rule)
+    return encode(Intent(header=Header(seq=seq, stamp_ns=stamp_ns, **src), arm=arm, impl="fcm",
+                         scores=(0.0, 0.0, 1.0) if label == 2 else (1.0, 0.0, 0.0), label=label,
+                         confidence=1.0, model_version=1))
+
+
+def test_hostile_seqs_and_the_wrong_arm_are_refused_and_counted(bus) -> None:
+    # before: an intent saying arm=right on the left key moved the right arm; one intent at
+    # seq 2^62 disabled the arm for the rest of the run; a coarse stream at seq 1e9 beside
+    # the surgeon's fine one held the MSF at its top
+    with Node(bus.settings(msf_init=0.4), "test", "watch") as node:
+        watch = Watch(node)
+        arbiter = bus.start("run", "msf-arbiter", "--set", "msf_init=0.4")
+        assert watch.wait_for(lambda: "msf-arbiter" in watch.services(), 20)
+        pub = node.publisher(keys.intent(node.ns, "left", "fcm"))
+        period = 1 / 60
+        start = time.time_ns()
+        for k in range(60):  # 1 s of the surgeon's confident fine motion, and the spoof
+            stamp = start + round(k * period * 1e9)
+            pub.put(_intent(k, 0, stamp))
+            pub.put(_intent(10**9 + k, 2, stamp))  # the spoof, far ahead
+            if k == 20:
+                pub.put(_intent(2**62, 2, stamp))  # one valid message far ahead
+                pub.put(_intent(k, 2, stamp, arm="right"))  # the wrong arm on the left key
+            watch.serve(period)
+        assert watch.wait_for(lambda: 59 in watch.msf, 3)
+        # fine at full confidence (-0.5/s) for 1 s from 0.4: msf_min, and it never went up
+        assert watch.msf[59] == pytest.approx(0.2)
+        seqs = sorted(watch.msf)
+        assert seqs[-1] == 59 and len(seqs) >= 55  # the stream was never disabled
+        # never up: neither the spoof nor the right arm's (wrong-key) coarse intent voted
+        values = [watch.msf[s] for s in seqs]
+        assert values == sorted(values, reverse=True)
+
+        def counted() -> bool:
+            st = _stat(watch, "msf-arbiter")
+            return st is not None and st.dropped.get("seq_jump", 0) == 61 and st.dropped.get("wrong_arm", 0) == 1
+
+        assert watch.wait_for(counted, 5), _stat(watch, "msf-arbiter").dropped
+        assert "Traceback" not in bus.output(arbiter)
+
+
+def test_a_second_source_in_the_namespace_is_refused_with_one_line(bus) -> None:
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Timed(node)
+        procs = [bus.start(*argv) for argv in PIPELINE]
+        assert watch.wait_for(lambda: len(watch.stats) >= 5, 30), sorted(watch.stats)
+        bus.start("run", "bridge", "--source", "sim", "--seed", "1")
+        assert watch.wait_for(lambda: _stat(watch, "bridge") is not None and len(watch.msf) > 30, 20)
+        first = _stat(watch, "bridge").extra["source"]
+        bus.start("run", "bridge", "--source", "sim", "--seed", "2")  # a second pipeline's bridge
+        assert watch.wait_for(lambda: len({s.extra.get("source") for s in watch.stats.values()
+                                           if s.service == "bridge"}) == 2, 20)
+        n0 = len(watch.scales)
+        watch.serve(2.0)
+
+        def refused() -> bool:
+            return all(s.dropped.get("second_source", 0) > 60 for s in watch.stats.values()
+                       if s.service == "feature-extractor")
+
+        assert watch.wait_for(refused, 5), [s.dropped for s in watch.stats.values()]
+        later = watch.scales[n0:]
+        assert later and all(s.header.source == first for s in later)  # the first is followed
+        assert sum(not s.failsafe for s in later) > 60  # and keeps the MSF fresh
+        for p in procs[:2]:  # the extractors: one line each, not one per frame
+            lines = [ln for ln in bus.output(p).splitlines() if "second source" in ln]
+            assert len(lines) == 1, lines
+            assert first in lines[0]
