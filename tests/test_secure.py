@@ -89,14 +89,14 @@ class Lab:
         self.procs.append(p)
         return p
 
-    def open(self, ident: str, certs: Path | None = None) -> zenoh.Session:
+    def open(self, ident: str, certs: Path | None = None, timeout_ms: int = 10_000) -> zenoh.Session:
         text = self.template.replace("IDENTITY", ident).replace("tls/ROUTER:7457", self.endpoint)
         if certs is not None:
             text = text.replace(str(self.certs), str(certs))
         path = self.tmp / f"{ident}-{len(self.sessions)}.json5"
         path.write_text(text)
         conf = zenoh.Config.from_file(str(path))
-        conf.insert_json5("connect/timeout_ms", "10000")  # the router may still be starting
+        conf.insert_json5("connect/timeout_ms", str(timeout_ms))  # the router may still be starting
         s = zenoh.open(conf)
         self.sessions.append(s)
         return s
@@ -204,6 +204,21 @@ def test_liveliness_tokens_under_a_service_name_only_from_that_service(lab) -> N
         t.undeclare()
 
 
+def test_rmw_zenoh_graph_tokens_only_from_the_bridge_and_the_robot_side(lab) -> None:
+    # the shape of rmw_zenoh's node tokens (docs/dvrk.md); the session-id chunk says who declared it
+    graph = "@ros2_lv/0/{}/0/0/NN/%/%/sims_bridge"
+    for ident in IDS:
+        lab.hold(lab.session(ident).liveliness().declare_token(graph.format(ident)))
+
+    def seen() -> set[str]:
+        replies = lab.observer.liveliness().get("@ros2_lv/**", timeout=1.0)
+        return {str(r.ok.key_expr).split("/")[2] for r in replies if r.ok is not None}
+
+    wait_for(lambda: {"bridge", "dvrk-console"} <= seen(), 5.0)
+    time.sleep(0.3)
+    assert seen() == {"bridge", "dvrk-console"}
+
+
 def answers(lab: Lab, key: str, asker: zenoh.Session) -> set[str]:
     replies = asker.get(key, timeout=1.5)
     return {r.ok.payload.to_bytes().decode() for r in replies if r.ok is not None}
@@ -239,9 +254,9 @@ def test_a_certificate_of_another_ca_does_not_connect(lab, tmp_path) -> None:
     foreign = tmp_path / "foreign"
     subprocess.run(["bash", str(SECURE / "make-certs.sh"), str(foreign), "127.0.0.1", "msf-arbiter"], check=True,
                    capture_output=True)
-    lab.session("monitor")  # the router is up
+    lab.session("msf-arbiter")  # the router is up, and takes this name from the lab CA
     with pytest.raises(zenoh.ZError):
-        lab.open("msf-arbiter", certs=foreign)
+        lab.open("msf-arbiter", certs=foreign, timeout_ms=1500)
 
 
 def test_health_is_not_fooled_by_a_token_of_another_identity(lab) -> None:
