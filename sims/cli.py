@@ -203,7 +203,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("top", help="a live table of the services: rates, drops, step time, label and MSF")
     p.add_argument("--once", action="store_true", help="watch --duration seconds (default 2.5), print one table")
+    p.add_argument("--wide", action="store_true", help="every column (instances, totals, drops by reason, "
+                   "step p50 and p99, every report); the default fits 80x24")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    _common(p)
+
+    p = sub.add_parser("foxglove", help="a live Foxglove WebSocket server of the namespace (Foxglove, Lichtblick)")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0: any free port)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--write-layout", type=Path, metavar="FILE",
+                   help="write the SIMS layout for this namespace to FILE and exit")
     _common(p)
 
     p = sub.add_parser("foxglove", help="a live Foxglove WebSocket server of the namespace (Foxglove, Lichtblick)")
@@ -370,6 +380,16 @@ def dispatch(args: argparse.Namespace) -> int:
         from sims.foxglove.server import serve
 
         return serve(settings, args.host, args.port, args.duration)
+    if args.command == "foxglove":
+        if args.write_layout is not None:
+            from sims.foxglove.layout import write_layout
+
+            write_layout(args.write_layout, settings.namespace, settings.arbiter_estimator)
+            print(f"layout for namespace {settings.namespace!r} -> {args.write_layout}", file=sys.stderr)
+            return 0
+        from sims.foxglove.server import serve
+
+        return serve(settings, args.host, args.port, args.duration)
     if args.command in ("record", "replay", "import", "topics", "top", "report"):
         return _tools(args, settings)
     raise AssertionError(args.command)
@@ -403,7 +423,7 @@ def _tools(args: argparse.Namespace, settings: Settings) -> int:
     elif args.command == "top":
         from sims.top import top
 
-        return top(settings, once=args.once, duration_s=args.duration)
+        return top(settings, once=args.once, duration_s=args.duration, wide=args.wide)
     elif args.command == "report":
         from sims.report import report
 
