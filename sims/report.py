@@ -432,9 +432,13 @@ def used_models(tr: Trace, settings: Settings) -> tuple[dict[str, dict[str, Any]
         return {a: None for a in ARMS}, f"the model could not be loaded: {exc}"
 
 
-def _v(x: Any) -> str:
+UNSET = {"msf_init": "msf_min", "m": "the model's", "weights": "the model's", "model_file": "the shipped model",
+         "user": "none"}
+
+
+def _v(x: Any, key: str = "") -> str:
     if x is None:
-        return "(default)"
+        return UNSET.get(key, "-")
     if isinstance(x, float):
         return format(x, ".4g")
     if isinstance(x, list):
@@ -487,7 +491,7 @@ def _pct(seconds: float | None, total: float | None) -> str:
 
 def _settings_html(tr: Trace, settings: Settings) -> str:
     values, where = used_settings(tr, settings)
-    rows = [[label, _v(values.get(key))] for key, label in SHOWN_SETTINGS if key in values]
+    rows = [[label, _v(values.get(key), key)] for key, label in SHOWN_SETTINGS if key in values]
     models, mwhere = used_models(tr, settings)
     parts = [f"<h2>Settings</h2><p class='note'>{html.escape(where)}</p>", _table(rows, cls="kv")]
     parts.append(f"<h2>Model</h2><p class='note'>{html.escape(mwhere)}"
@@ -531,8 +535,6 @@ def _html(result: dict[str, Any], images: list[list[tuple[str, Path]]], text: st
         + f"<br>labels and MSF: {esc(result['origin'])}</p>",
     ]
     parts += [f"<p class='warn'>warning: {esc(w)}</p>" for w in result["warnings"]]
-    if tr is not None and settings is not None:
-        parts.append(_settings_html(tr, settings))
     for k, seg in enumerate(result["trials"], 1):
         title = f"Trial {k}" if len(result["trials"]) > 1 else "Metrics"
         parts.append(f"<h2>{title}</h2>{_metrics_html(seg)}")
@@ -540,6 +542,8 @@ def _html(result: dict[str, Any], images: list[list[tuple[str, Path]]], text: st
             data = base64.b64encode(png.read_bytes()).decode()
             parts.append(f"<figure><img alt='{esc(caption)}' src='data:image/png;base64,{data}'>"
                          f"<figcaption>{esc(caption)}</figcaption></figure>")
+    if tr is not None and settings is not None:
+        parts.append(_settings_html(tr, settings))
     parts.append(f"<details><summary>metrics as text</summary><pre>{esc(text)}</pre></details>")
     parts.append("</body></html>")
     return "\n".join(parts)

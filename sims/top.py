@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass, field
 
 import zenoh
+from rich import box
 from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
@@ -22,6 +23,7 @@ from rich.text import Text
 
 from sims import keys
 from sims.config import Settings
+from sims.foxglove.channels import stats_role
 from sims.messages import LABELS, Intent, Scale, Stats
 from sims.runtime import Node, install_signal_handlers, instance_name
 
@@ -80,45 +82,99 @@ class View:
     def on_scale(self, s: Scale) -> None:
         self.scale = s
 
-    def render(self, namespace: str) -> Group:
-        t = Table(title=f"SIMS services in namespace {namespace!r}", expand=False)
-        for col, just in (("service", "left"), ("instance", "left"), ("state", "left"), ("in/s", "right"),
-                          ("out/s", "right"), ("dropped", "right"), ("step p50 µs", "right"),
-                          ("step p99 µs", "right"), ("reports", "left")):
-            t.add_column(col, justify=just)
-        for name in sorted(self.rows):
+    def render(self, namespace: str, wide: bool = False, height: int | None = None) -> Group:
+        """The table and the arms' line. Compact (the default) fits 80x24: one row per
+        service with its role, rates, total drops, p99 step time and what it reports now;
+        rows beyond ``height`` are cut with a count. ``wide``: every column."""
+        t = Table(title=f"SIMS services in namespace {namespace!r}", expand=False, box=box.SIMPLE_HEAD,
+                  pad_edge=False, padding=(0, 1, 0, 0), title_justify="left")
+        columns = WIDE_COLUMNS if wide else COMPACT_COLUMNS
+        for col, just in columns:
+            loose = col in ("reports", "now")
+            t.add_column(col, justify=just, no_wrap=not loose, min_width=None if loose else len(col),
+                         overflow="fold" if wide else "ellipsis")
+        names = sorted(self.rows, key=lambda n: (_order(self.rows[n].service), n))
+        room = None if wide or height is None else max(3, height - 10)
+        shown = names if room is None or len(names) <= room else names[:room - 1]
+        for name in shown:
             r = self.rows[name]
             s = r.stats
-            dropped = "-" if s is None else (str(sum(s.dropped.values())) + (
-                " " + ", ".join(f"{k}={v}" for k, v in sorted(s.dropped.items())) if s.dropped else ""))
-            extra = "" if s is None else "  ".join(f"{k}={s.extra[k]}" for k in SHOWN_EXTRA if s.extra.get(k) is not None)
-            t.add_row(r.service, r.instance, Text("alive", "green") if r.alive else Text("gone", "red"),
-                      _num(r.rate_in, ".1f"), _num(r.rate_out, ".1f"), dropped,
-                      _num(s.step_us_p50 if s else None, ".0f"), _num(s.step_us_p99 if s else None, ".0f"), extra)
+            state = Text("alive", "green") if r.alive else Text("gone", "red")
+            dropped = "-" if s is None else str(sum(s.dropped.values()))
+            if wide:
+                why = "" if s is None or not s.dropped else " " + ", ".join(f"{k}={v}" for k, v in sorted(s.dropped.items()))
+                extra = "" if s is None else "  ".join(f"{k}={s.extra[k]}" for k in SHOWN_EXTRA
+                                                       if s.extra.get(k) is not None)
+                t.add_row(r.service, r.instance, state, _num(r.rate_in, ".1f"), _num(r.rate_out, ".1f"),
+                          "-" if s is None else str(s.received), dropped + why,
+                          _num(s.step_us_p50 if s else None, ".0f"), _num(s.step_us_p99 if s else None, ".0f"), extra)
+            else:
+                role = (stats_role(s) if s else None) or "-"
+                t.add_row(r.service, role, state, _num(r.rate_in, ".0f"), _num(r.rate_out, ".0f"), dropped,
+                          _num(s.step_us_p99 if s else None, ".0f"), _now(s))
+        if len(shown) < len(names):
+            t.add_row(f"+{len(names) - len(shown)} more", "--wide", "shows", "all")
         arms = []
         for arm in ("left", "right"):
             i = self.intent.get(arm)
             own = None if self.scale is None else (self.scale.msf_left if arm == "left" else self.scale.msf_right)
             label = f"{LABELS[i.label]} ({i.confidence:.2f})" if i else "-"
-            arms.append(f"{arm}: {label}  MSF {_num(own, '.3f')}")
+            arms.append(f"{arm}: {label} MSF {_num(own, '.3f')}")
         applied = "-" if self.scale is None else f"{self.scale.msf:.3f}" + ("  FAILSAFE" if self.scale.failsafe else "")
         driven = (f"MSF driven by estimator {self.driving}" if self.driving is not None
                   else f"estimator {self.impl}: the setting, no arbiter stats yet")
-        line = Text("   ".join(arms) + f"   applied MSF {applied}   ({driven})")
-        return Group(t, line)
+        line = Text("  ".join(arms) + f"\napplied MSF {applied}  ({driven})")
+        legend = Text("in/s, out/s: rates; drops: totals since start; p99: step time, µs"
+                      + ("" if wide else "; --wide: all"), style="dim")
+        return Group(t, line, legend)
+
+
+# the compact view fits 80 columns: the role instead of the instance (host and pid),
+# one drops total, one step time, what the service reports now in a few words
+COMPACT_COLUMNS = (("service", "left"), ("role", "left"), ("state", "left"), ("in/s", "right"),
+                   ("out/s", "right"), ("drops", "right"), ("p99", "right"), ("now", "left"))
+WIDE_COLUMNS = (("service", "left"), ("instance", "left"), ("state", "left"), ("in/s", "right"),
+                ("out/s", "right"), ("received (total)", "right"), ("dropped (total, by reason)", "right"),
+                ("step p50 µs", "right"), ("step p99 µs", "right"), ("reports", "left"))
+PIPELINE_ORDER = ("bridge", "feature-extractor", "intent-estimator", "msf-arbiter", "trainer")
+
+
+def _order(service: str) -> int:
+    return PIPELINE_ORDER.index(service) if service in PIPELINE_ORDER else len(PIPELINE_ORDER)
+
+
+def _now(s: Stats | None) -> str:
+    """What a service reports, in a few words for the compact view."""
+    if s is None:
+        return ""
+    x = s.extra
+    if x.get("label") is not None:
+        conf = x.get("confidence")
+        return f"{x['label']} {float(conf):.2f}" if isinstance(conf, (int, float)) else str(x["label"])
+    if x.get("msf") is not None:
+        return f"msf {float(x['msf']):.3f}"
+    if x.get("written") is not None:
+        return f"{x['written']} msgs"
+    if x.get("channels") is not None:
+        return f"{x['channels']} channels"
+    return ""
 
 
 def _num(x: float | None, spec: str) -> str:
     return "-" if x is None else format(x, spec)
 
 
-def top(settings: Settings, once: bool = False, duration_s: float | None = None, refresh_s: float = 1.0) -> int:
-    """Live until Ctrl-C (or ``duration_s``); ``once``: watch ``duration_s`` (default 2.5 s), print one table."""
+def top(settings: Settings, once: bool = False, duration_s: float | None = None, refresh_s: float = 1.0,
+        wide: bool = False) -> int:
+    """Live until Ctrl-C (or ``duration_s``); ``once``: watch ``duration_s`` (default 2.5 s), print one table.
+    Compact (fits 80x24) unless ``wide``."""
     view = View(settings.arbiter_estimator)
     node = Node(settings, "top", instance_name())
     install_signal_handlers(node.stop)
-    # a pipe or a file gets the whole table, not one cut to 80 columns
-    console = Console(file=sys.stdout, width=None if sys.stdout.isatty() else 200)
+    # a pipe or a file gets the whole table: 80 columns compact, 200 wide
+    tty = sys.stdout.isatty()
+    console = Console(file=sys.stdout, width=None if tty else (200 if wide else 80))
+    height = console.size.height if tty else None
     with node:
         ns = node.ns
         node.subscribe(keys.stats_all(ns), Stats, view.on_stats)
@@ -133,13 +189,13 @@ def top(settings: Settings, once: bool = False, duration_s: float | None = None,
         try:
             if once:
                 node.serve_until(time.time_ns() + (duration_s or 2.5) * 1e9)
-                console.print(view.render(ns))
+                console.print(view.render(ns, wide, height))
                 return 0
             end = None if duration_s is None else time.monotonic() + duration_s
-            with Live(view.render(ns), console=console, refresh_per_second=4, transient=False) as live:
+            with Live(view.render(ns, wide, height), console=console, refresh_per_second=4, transient=False) as live:
                 while not node.stop.is_set() and (end is None or time.monotonic() < end):
                     node.serve_until(time.time_ns() + refresh_s * 1e9)
-                    live.update(view.render(ns))
+                    live.update(view.render(ns, wide, height))
         finally:
             tokens.undeclare()
     return 0

@@ -1,18 +1,21 @@
-"""A check of JSON values against the JSON Schema subset the recorder writes.
+"""The JSON Schema subset the recorder writes, and values checked against it.
 
-The ``jsonschema`` package is not a dependency; this covers exactly the keywords
-``sims.recording.json_schema`` emits and fails loudly on any other, so a schema that
-grows a keyword a viewer might not understand is caught here first.
+:func:`check_structure` covers exactly the keywords ``sims.recording.json_schema`` emits
+and fails loudly on any other, so a schema that grows a keyword a viewer might not
+understand is caught here first; :func:`validate` checks a value with the ``jsonschema``
+package (a test dependency).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import jsonschema
+
 ANNOTATIONS = {"$schema", "title", "description", "default"}
 KEYWORDS = {"type", "properties", "required", "additionalProperties", "items", "minItems", "maxItems", "enum",
-            "const", "minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum", "anyOf", "propertyNames"}
-TYPES = {"object": dict, "array": list, "string": str, "boolean": bool, "null": type(None)}
+            "const", "minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum", "anyOf", "propertyNames",
+            "minLength", "maxLength", "pattern"}
 
 
 class Invalid(AssertionError):
@@ -39,64 +42,10 @@ def check_structure(schema: Any, where: str = "$") -> None:
         check_structure(sub, f"{where}|{k}")
 
 
-def _is(value: Any, t: str) -> bool:
-    if t == "integer":
-        return isinstance(value, int) and not isinstance(value, bool)
-    if t == "number":
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    return isinstance(value, TYPES[t])
-
-
 def validate(value: Any, schema: dict[str, Any], where: str = "$") -> None:
-    t = schema.get("type")
-    if t is not None:
-        types = t if isinstance(t, list) else [t]
-        if not any(_is(value, x) for x in types):
-            raise Invalid(f"{where}: {value!r} is not of type {t}")
-    if "anyOf" in schema:
-        errors = []
-        for sub in schema["anyOf"]:
-            try:
-                validate(value, sub, where)
-                break
-            except Invalid as exc:
-                errors.append(str(exc))
-        else:
-            raise Invalid(f"{where}: matches none of anyOf ({errors})")
-    if "enum" in schema and value not in schema["enum"]:
-        raise Invalid(f"{where}: {value!r} not in {schema['enum']}")
-    if "const" in schema and value != schema["const"]:
-        raise Invalid(f"{where}: {value!r} != {schema['const']!r}")
-    if _is(value, "number"):
-        if "minimum" in schema and value < schema["minimum"]:
-            raise Invalid(f"{where}: {value} < minimum {schema['minimum']}")
-        if "maximum" in schema and value > schema["maximum"]:
-            raise Invalid(f"{where}: {value} > maximum {schema['maximum']}")
-        if "exclusiveMinimum" in schema and value <= schema["exclusiveMinimum"]:
-            raise Invalid(f"{where}: {value} <= exclusiveMinimum {schema['exclusiveMinimum']}")
-        if "exclusiveMaximum" in schema and value >= schema["exclusiveMaximum"]:
-            raise Invalid(f"{where}: {value} >= exclusiveMaximum {schema['exclusiveMaximum']}")
-    if isinstance(value, list):
-        if "minItems" in schema and len(value) < schema["minItems"]:
-            raise Invalid(f"{where}: fewer than {schema['minItems']} items")
-        if "maxItems" in schema and len(value) > schema["maxItems"]:
-            raise Invalid(f"{where}: more than {schema['maxItems']} items")
-        if isinstance(schema.get("items"), dict):
-            for k, item in enumerate(value):
-                validate(item, schema["items"], f"{where}[{k}]")
-    if isinstance(value, dict):
-        props = schema.get("properties", {})
-        for name in schema.get("required", []):
-            if name not in value:
-                raise Invalid(f"{where}: missing required {name!r}")
-        extra = schema.get("additionalProperties", True)
-        names = schema.get("propertyNames")
-        for name, item in value.items():
-            if names is not None:
-                validate(name, names, f"{where}<{name}>")
-            if name in props:
-                validate(item, props[name], f"{where}.{name}")
-            elif extra is False:
-                raise Invalid(f"{where}: unexpected property {name!r}")
-            elif isinstance(extra, dict):
-                validate(item, extra, f"{where}.{name}")
+    """``value`` against ``schema`` by the ``jsonschema`` package (the draft the schema
+    names); the first error as :class:`Invalid`."""
+    cls = jsonschema.validators.validator_for(schema)
+    error = jsonschema.exceptions.best_match(cls(schema).iter_errors(value))
+    if error is not None:
+        raise Invalid(f"{where}{'.' if error.path else ''}{'.'.join(map(str, error.path))}: {error.message}")

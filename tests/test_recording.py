@@ -261,3 +261,61 @@ def test_import_jigsaws_then_offline_equals_offline_on_the_text(tmp_path) -> Non
     assert r.returncode == 0, r.stderr
     recording = tmp_path / "mcap" / f"{src.stem}.mcap"
     assert read_frames(recording) == read_frames(src)
+
+
+def test_report_shows_recorded_settings_model_and_agreement_with_the_simulator(tmp_path) -> None:
+    """A recording that carries its settings and starting model (as `sims record` writes
+    them) shows those, not the report's own; the simulator's truth gives agreement."""
+    from sims.recording import write_settings_metadata
+
+    path = tmp_path / "s.mcap"
+    frames = sim_frames(4.0, seed=2)
+    recorded = load_settings(msf_max=0.45, v_ref=0.25)
+    pipeline = Pipeline(load_settings())
+    truth, got = [], {a: [] for a in ARMS}
+    with RecordingWriter(path, NS) as w:
+        write_settings_metadata(w, recorded)
+        for f in frames:
+            h = f.header
+            w.write(keys.kinematics(NS), f, h.stamp_ns)
+            rows = pipeline.step(f)
+            for r in rows:
+                w.write(keys.intent(NS, r.arm, "fcm"), Intent(header=h, arm=r.arm, impl="fcm", scores=(
+                    r.u_fine, r.u_neutral, r.u_coarse), label=r.label, confidence=r.confidence, model_version=4),
+                    h.stamp_ns)
+                got[r.arm].append(r.label)
+            truth.append(f.phase)
+            by = {r.arm: r for r in rows}
+            w.write(keys.msf(NS), Scale(header=h, msf=rows[0].msf, msf_left=by["left"].msf_arm,
+                                        msf_right=by["right"].msf_arm), h.stamp_ns)
+    result = report(load_settings(), path, tmp_path / "r")
+    agree = result["trials"][0]["label_agreement"]
+    keep = [i for i, p in enumerate(truth) if p in ("fine", "neutral", "coarse")]
+    expect = sum(got["left"][i] == ("fine", "neutral", "coarse").index(truth[i]) for i in keep) / len(keep)
+    assert agree["left"] == pytest.approx(expect)
+    assert result["trials"][0]["clutch"]["in_data"] is True  # the simulator has a clutch
+    page = (tmp_path / "r" / "report.html").read_text()
+    assert "recorded with the session" in page and "<td>0.45</td>" in page and "<td>0.25</td>" in page
+    assert "fine centre" in page and "model version 4" in page
+    assert "label agreement with ground truth" in page and f"left {expect:.1%}" in page
+
+
+@needs_jigsaws
+def test_report_of_a_jigsaws_trial_says_what_is_not_in_the_data(tmp_path) -> None:
+    src = jigsaws_files()[0]
+    r = run_cli("import", "jigsaws", str(src), "--out", str(tmp_path / "mcap"))
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "rep"
+    r = run_cli("report", str(tmp_path / "mcap" / f"{src.stem}.mcap"), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "0 presses" not in r.stdout and "clutch                        not in this data" in r.stdout
+    result = json.loads((out / "metrics.json").read_text())
+    (trial,) = result["trials"]
+    assert trial["clutch"] == {"count": None, "duration_s": None, "in_data": False}
+    assert trial["label_agreement"] is None
+    page = (out / "report.html").read_text()
+    assert "0 presses" not in page and "not in this data (the source has no clutch signal)" in page
+    assert "this report&#x27;s (the offline pipeline ran with them)" in page and "fine centre" in page
+    for name in ("time fine", "time neutral", "time coarse"):
+        assert name in page
+    assert page.count("data:image/png;base64,") == 3

@@ -1,0 +1,70 @@
+"""``sims top``'s layout: the compact view fits 80x24, ``--wide`` shows every column."""
+
+from __future__ import annotations
+
+from rich.console import Console
+
+from sims.messages import Header, Intent, Scale, Stats
+from sims.runtime import instance_name
+from sims.top import View
+
+NS = "lab"
+
+
+def view_of(n_extra: int = 0) -> View:
+    view = View("fcm")
+    services = [("bridge", instance_name("sim"), {"msf": 0.3123, "seq": 123456}),
+                *[("feature-extractor", instance_name(a), {}) for a in ("left", "right")],
+                *[("intent-estimator", instance_name(f"{a}-fcm"),
+                   {"arm": a, "impl": "fcm", "label": "coarse", "confidence": 0.8123, "model_version": 12})
+                  for a in ("left", "right")],
+                ("msf-arbiter", instance_name(), {"msf": 0.3123, "msf_left": 0.3, "msf_right": 0.3123,
+                                                  "failsafe": 0, "estimator": "fcm"}),
+                ("trainer", instance_name(), {}), ("recorder", instance_name(), {"written": 1234567}),
+                *[(f"tool-{k}", instance_name(), {}) for k in range(n_extra)]]
+    for uptime in (10.0, 11.0):
+        for service, instance, extra in services:
+            view.on_token(f"sims/{NS}/alive/{service}/{instance}", True)
+            n = int(uptime * 60)
+            view.on_stats(Stats(header=Header(seq=n, stamp_ns=n), service=service, instance=instance, stamp_ns=n,
+                                uptime_s=uptime, received=n * 1000, published=n * 1000,
+                                dropped={"queue_full": 12345, "decode": 3}, step_us_p50=1234.5,
+                                step_us_p99=98765.4, extra=extra))
+    h = Header(seq=1, stamp_ns=1)
+    for arm in ("left", "right"):
+        view.on_intent(Intent(header=h, arm=arm, impl="fcm", scores=(0.1, 0.1, 0.8), label=2, confidence=0.8,
+                              model_version=12))
+    view.on_scale(Scale(header=h, msf=0.3123, msf_left=0.3, msf_right=0.3123))
+    return view
+
+
+def shown(view: View, width: int, height: int | None, wide: bool = False) -> list[str]:
+    console = Console(width=width, record=True, file=open("/dev/null", "w"))
+    console.print(view.render(NS, wide, height))
+    return console.export_text().rstrip("\n").splitlines()
+
+
+def test_compact_view_fits_80x24_with_every_pipeline_service_and_the_arms() -> None:
+    lines = shown(view_of(), 80, 24)
+    assert len(lines) <= 24 and max(map(len, lines)) <= 80, "\n".join(lines)
+    text = "\n".join(lines)
+    for name in ("bridge", "feature-extractor", "intent-estimator", "msf-arbiter", "trainer", "recorder",
+                 "left-fcm", "coarse 0.81", "msf 0.312", "applied MSF 0.312"):
+        assert name in text, text
+    assert instance_name() not in text, "the compact view names roles, not host-pid instances"
+    assert "12348" in text  # drops: the total
+
+
+def test_compact_view_cuts_rows_it_has_no_room_for_and_says_so() -> None:
+    lines = shown(view_of(n_extra=30), 80, 24)
+    assert len(lines) <= 24 and max(map(len, lines)) <= 80, "\n".join(lines)
+    text = "\n".join(lines)
+    assert "more" in text and "--wide shows all" in " ".join(text.split())
+    assert "msf-arbiter" in text  # the pipeline comes first
+
+
+def test_wide_view_has_every_column_and_row() -> None:
+    text = "\n".join(shown(view_of(n_extra=30), 200, 24, wide=True))
+    for name in ("received (total)", "dropped (total, by reason)", "queue_full=12345", "step p50 µs",
+                 "model_version=12", instance_name("left-fcm"), "tool-29"):
+        assert name in text, name
