@@ -216,14 +216,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the SIMS layout for this namespace to FILE and exit")
     _common(p)
 
-    p = sub.add_parser("foxglove", help="a live Foxglove WebSocket server of the namespace (Foxglove, Lichtblick)")
-    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0: any free port)")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--write-layout", type=Path, metavar="FILE",
-                   help="write the SIMS layout for this namespace to FILE and exit")
-    _common(p)
-
     p = sub.add_parser("report", help="the paper's metrics and plots from an MCAP recording")
     p.add_argument("input", type=Path, help="the MCAP recording")
     p.add_argument("--out", type=Path, required=True, help="directory for metrics.json, PNGs, report.html")
@@ -370,16 +362,6 @@ def dispatch(args: argparse.Namespace) -> int:
         return study_command(settings, args.out, args.study_config, participants=args.participants,
                              repetitions=args.repetitions, seed=args.seed, tasks=args.tasks,
                              conditions=args.condition, plots=args.plots, live=args.live)
-    if args.command == "foxglove":
-        if args.write_layout is not None:
-            from sims.foxglove.layout import write_layout
-
-            write_layout(args.write_layout, settings.namespace, settings.arbiter_estimator)
-            print(f"layout for namespace {settings.namespace!r} -> {args.write_layout}", file=sys.stderr)
-            return 0
-        from sims.foxglove.server import serve
-
-        return serve(settings, args.host, args.port, args.duration)
     if args.command == "foxglove":
         if args.write_layout is not None:
             from sims.foxglove.layout import write_layout
