@@ -160,3 +160,84 @@ def test_a_second_source_in_the_namespace_is_refused_with_one_line(bus) -> None:
             lines = [ln for ln in bus.output(p).splitlines() if "second source" in ln]
             assert len(lines) == 1, lines
             assert first in lines[0]
+
+
+def _features(seq: int, source: str, arm: str = "left") -> bytes:
+    from sims.messages import Features
+
+    return encode(Features(header=Header(seq=seq, stamp_ns=seq, source=source), arm=arm, f1=0.1, f2=0.2, f3=0.3))
+
+
+def test_the_trainer_takes_features_from_one_source_and_answers_the_model_after_a_version(bus) -> None:
+    import json
+
+    from sims.codec import decode
+    from sims.messages import ModelUpdate
+
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        bus.start("run", "trainer")
+        assert watch.wait_for(lambda: "trainer" in watch.services(), 20)
+        pub = node.publisher(keys.features(node.ns, "left"))
+        for k in range(100):  # the pipeline's source, and an injected stream beside it
+            pub.put(_features(k, "bridge-a"))
+            pub.put(_features(k, "injector"))
+            if k == 50:
+                pub.put(_features(k + 1, "bridge-a", arm="right"))  # the right arm's, on the left key
+            watch.serve(0.002)
+
+        def counted() -> bool:
+            st = _stat(watch, "trainer")
+            return st is not None and st.received == 201 and st.dropped == {"second_source": 100, "wrong_arm": 1}
+
+        assert watch.wait_for(counted, 5), _stat(watch, "trainer")
+        # the model after a version: the shipped model is v1; after 0 is v1, after 1 none yet
+        key = keys.model(node.ns, "left")
+
+        def ask(payload: str | None):  # noqa: ANN202
+            for _ in range(10):
+                replies = list(node.session.get(key, payload=payload, timeout=1.0))
+                if replies:
+                    return replies[0]
+                time.sleep(0.2)
+            raise AssertionError("no answer")
+
+        first = ask(json.dumps({"after": 0}))
+        assert first.ok is not None and decode(first.ok.payload.to_bytes(), ModelUpdate).model.version == 1
+        assert ask(json.dumps({"after": 1})).ok is None  # answered with an error: none after v1
+        assert ask(json.dumps({"after": "x"})).ok is None
+        current = ask(None)
+        assert decode(current.ok.payload.to_bytes(), ModelUpdate).model.version == 1
+
+
+def test_a_late_estimator_catches_up_one_version_at_a_time(bus) -> None:
+    import json
+
+    from services.intent_estimator.fcm import load_model
+    from sims.messages import ModelUpdate
+
+    shipped = load_model()
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        key = keys.model(node.ns, "left")
+        asked: list[int] = []
+
+        def serve(query) -> None:  # noqa: ANN001  a trainer that has refitted up to v4
+            after = json.loads(query.payload.to_bytes())["after"] if query.payload is not None else 3
+            asked.append(after)
+            if after >= 4:
+                query.reply_err("none after v4")
+                return
+            model = shipped.model_copy(update={"version": after + 1})
+            query.reply(key, encode(ModelUpdate(header=Header(seq=after + 1, stamp_ns=1), arm="left", model=model)))
+
+        node.session.declare_queryable(key, serve)
+        bus.start("run", "intent-estimator", "--arm", "left", "--impl", "fcm")
+
+        def caught_up() -> bool:
+            st = _stat(watch, "intent-estimator")
+            return st is not None and st.extra.get("model_version") == 4
+
+        assert watch.wait_for(caught_up, 20), _stat(watch, "intent-estimator")
+        assert sorted(set(asked)) == [1, 2, 3, 4]  # v1 (shipped) asks after 1, then after each swap
+        assert _stat(watch, "intent-estimator").extra["model_swaps"] == 3
