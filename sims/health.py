@@ -30,8 +30,16 @@ def main(settings: Settings, service: str, mine: bool = False, timeout_s: float 
         raise ConfigError(f"--timeout must be a positive number of seconds (got {timeout_s})")
     host = os.uname().nodename
     zenoh.try_init_log_from_env()
+    conf = zenoh_config(settings)
+    # a client waits for its router for good; a probe waits as long as it was told
+    conf.insert_json5("connect/timeout_ms", str(max(1, round(timeout_s * 1000))))
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        print(f"{service}: not alive: the bus is not reachable ({str(exc).split(' at ')[0]})", file=sys.stderr)
+        return 1
     found = []
-    with zenoh.open(zenoh_config(settings)) as session:
+    with session:
         for reply in session.liveliness().get(keys.alive(settings.namespace, service, "*"), timeout=timeout_s):
             if reply.ok is None:
                 continue

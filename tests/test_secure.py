@@ -320,3 +320,12 @@ def test_the_default_profile_trusts_anyone_on_the_bus(bus) -> None:
         assert wait_for(lambda: got == [b"any scale"], 3.0)
         del held
     assert r.returncode == 0 and "stranger" in r.stdout, r.stdout + r.stderr
+
+
+def test_health_without_a_router_says_so_within_its_timeout(certs) -> None:
+    """A client waits for its router for good; the probe only as long as --timeout."""
+    start = time.monotonic()
+    r = run_cli("health", "msf-arbiter", "--timeout", "1", "--secure", str(certs),
+                "--connect", f"tls/127.0.0.1:{free_port()}", timeout=60)
+    assert r.returncode == 1 and time.monotonic() - start < 20, r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "not reachable" in r.stderr, r.stderr
