@@ -107,20 +107,52 @@ def _print_model(model, n: int, path: Path) -> None:  # noqa: ANN001
 
 
 def ctl_arbiter(settings: Settings, estimator: str | None) -> int:
+    """Ask the arbiter which estimator drives the MSF, or switch it to ``estimator``:
+    only to one that runs for every arm (its liveliness tokens are on the bus), since an
+    arbiter that follows an estimator nobody runs holds the MSF at msf_min."""
     from sims.runtime import Node
 
-    request = json.dumps({} if estimator is None else {"estimator": estimator})
     with Node(settings, "ctl", "cli") as node:
-        deadline = time.monotonic() + 3.0
-        while True:
-            replies = list(node.session.get(keys.ctl(node.ns, "arbiter"), payload=request, timeout=1.0))
-            if replies or time.monotonic() > deadline:
-                break
-            time.sleep(0.2)  # discovery of the arbiter may take a moment
-    if not replies:
-        raise SimsError(f"no arbiter answered on {keys.ctl(settings.namespace, 'arbiter')}")
-    reply = replies[0]
+        reply = _ask_arbiter(node, {})  # also waits for discovery: the arbiter answers once we see it
+        if estimator is not None and reply.ok is not None:
+            running = _estimators_running(node, settings.arms)
+            missing = [arm for arm in settings.arms if estimator not in running.get(arm, set())]
+            if missing:
+                have = ", ".join(f"{arm}: {', '.join(sorted(running.get(arm, ()))) or 'none'}" for arm in settings.arms)
+                raise SimsError(f"no {estimator!r} estimator is running for the {' and '.join(missing)} arm "
+                                f"(running: {have}); start it (sims up --impl {estimator}) before switching")
+            reply = _ask_arbiter(node, {"estimator": estimator})
     if reply.ok is None:
         raise SimsError(f"arbiter refused: {reply.err.payload.to_string()}")
     print(f"arbiter estimator: {json.loads(reply.ok.payload.to_string())['estimator']}")
     return 0
+
+
+def _ask_arbiter(node, request: dict):  # noqa: ANN001, ANN202
+    deadline = time.monotonic() + 3.0
+    while True:
+        replies = list(node.session.get(keys.ctl(node.ns, "arbiter"), payload=json.dumps(request), timeout=1.0))
+        if replies or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)  # discovery of the arbiter may take a moment
+    if not replies:
+        raise SimsError(f"no arbiter answered on {keys.ctl(node.ns, 'arbiter')}")
+    return replies[0]
+
+
+def _estimators_running(node, arms: tuple[str, ...] | list[str], timeout_s: float = 1.0) -> dict[str, set[str]]:  # noqa: ANN001
+    """Which estimator implementations have a live instance, per arm, by liveliness
+    (an estimator's instance is named ``{arm}-{impl}-{host}-{pid}``)."""
+    from services.intent_estimator.estimators import available
+
+    names = available()
+    running: dict[str, set[str]] = {}
+    for reply in node.session.liveliness().get(keys.alive(node.ns, "intent-estimator", "*"), timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        instance = str(reply.ok.key_expr).rsplit("/", 1)[-1]
+        for arm in arms:
+            for impl in names:
+                if instance.startswith(f"{arm}-{impl}-"):
+                    running.setdefault(arm, set()).add(impl)
+    return running

@@ -1,27 +1,71 @@
-"""``sims up``: every service as its own OS process, restarted when it crashes.
+"""``sims up``: every service as its own OS process, restarted when it stops.
 
 The children get the effective settings as a JSON file (so a TOML file, SIMS_*
-variables and flags given to ``sims up`` reach them unchanged). On Ctrl-C or SIGTERM
-the children get SIGTERM, then SIGKILL after a grace period.
+variables and flags given to ``sims up`` reach them unchanged). What the supervisor
+promises:
+
+- Before anything starts: endpoints that conflict (``--listen X --connect X``: every
+  service would listen on X and connect to it, and none but the first would link) and a
+  namespace that already has a pipeline (an arbiter's liveliness token is on the bus:
+  two arbiters would publish the MSF) are one-line errors.
+- A child that stops, for any reason and with any exit code, is restarted with a short
+  backoff, and the supervisor says so (a replay bridge that reaches the end of its
+  recording is done: it is not replayed again).
+- A child that fails the same way (same exit code, same last error line) three times
+  in a row, each within seconds of starting, is a permanent error (a bad ``--model``,
+  ``--user`` without a profile, a missing replay input): the supervisor stops every
+  child and exits non-zero with the child's own one-line error.
+- The children die with the supervisor, however it dies (``kill -9`` included): each
+  child asks the kernel for SIGTERM when its parent goes (``prctl(PR_SET_PDEATHSIG)``,
+  :func:`follow_parent`), and exits at once if the parent is already gone. The signal
+  follows the thread that started the child, so a Supervisor is started and polled from
+  one long-lived thread (the main one, in every command that has one).
+
+On Ctrl-C or SIGTERM the children get SIGTERM, then SIGKILL after a grace period.
+Children's stderr (their one-line errors and warnings) is passed on, prefixed by
+nothing, each distinct line once per child.
 """
 
 from __future__ import annotations
 
+import ctypes
+import os
 import signal
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
+from sims import keys
 from sims.config import Settings
+from sims.errors import ConfigError, ServicesError
 from sims.runtime import install_signal_handlers
 
 GRACE_S = 3.0
 RESTART_BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
+QUICK_EXIT_S = 10.0  # a child that stops sooner than this after its start has not really run
+GIVE_UP_AFTER = 3  # identical quick failures in a row: a permanent error, not a crash
+PROBE_S = 1.0  # how long to look for another pipeline's arbiter before starting one
+PARENT_ENV = "SIMS_SUPERVISOR_PID"  # set in a child's environment: the pid it dies with
+PR_SET_PDEATHSIG = 1
+
+
+def follow_parent() -> None:
+    """In a child of ``sims up``: SIGTERM when the supervisor dies, even by SIGKILL.
+
+    The kernel sends the signal when the parent (the thread that forked us) exits; a
+    parent that died before this call is seen by the parent pid having changed."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() != int(parent):
+        os._exit(0)  # the supervisor is already gone: nothing to serve
 
 
 @dataclass
@@ -31,6 +75,12 @@ class Child:
     proc: subprocess.Popen | None = None
     restarts: int = 0
     started: float = 0.0
+    once: bool = False  # done when it exits 0 (a replay bridge at the end of its recording)
+    done: bool = False
+    error: str | None = None  # the last error line of the current run
+    failures: list[tuple[int, str | None]] = field(default_factory=list)  # quick exits in a row
+    shown: set[str] = field(default_factory=set)  # lines already passed on
+    reader: threading.Thread | None = None
 
 
 def service_commands(settings: Settings, impls: list[str] | None = None, source: list[str] | None = None,
@@ -49,44 +99,133 @@ def service_commands(settings: Settings, impls: list[str] | None = None, source:
     return cmds
 
 
+def check_endpoints(settings: Settings) -> None:
+    """Endpoints every child would share and that cannot work shared: one a service both
+    listens on and connects to (only the first child could bind it; the rest would
+    connect to it and, listening nowhere, never link to each other)."""
+    z = settings.zenoh
+    both = sorted({e.strip() for e in z.listen} & {e.strip() for e in z.connect})
+    if both:
+        raise ConfigError(f"setting 'zenoh.listen': {', '.join(both)} is also a --connect endpoint; every service "
+                          "would listen on it and connect to it, and they would not link (give it to --connect alone)")
+
+
+def check_namespace_free(settings: Settings, wait_s: float = PROBE_S) -> None:
+    """Refuse to start a second pipeline where one runs: an arbiter's liveliness token
+    in the namespace means two arbiters would publish the MSF."""
+    import zenoh
+
+    from sims.runtime import zenoh_config
+
+    found: list[str] = []
+    got = threading.Event()
+
+    def on_token(sample: zenoh.Sample) -> None:  # Zenoh's thread: note it, no more
+        if sample.kind == zenoh.SampleKind.PUT:
+            found.append(str(sample.key_expr).rsplit("/", 1)[-1])
+            got.set()
+
+    zenoh.try_init_log_from_env()
+    with zenoh.open(zenoh_config(settings)) as session:
+        sub = session.liveliness().declare_subscriber(keys.alive(settings.namespace, "msf-arbiter", "*"), on_token,
+                                                      history=True)
+        got.wait(wait_s)
+        sub.undeclare()
+    if found:
+        raise ServicesError(f"namespace {settings.namespace!r} already has a pipeline (msf-arbiter {found[0]} is "
+                            "alive): stop it, or start this one with --namespace NAME")
+
+
+def _last_error(lines: list[str]) -> str | None:
+    errors = [line for line in lines if line.startswith("sims: error: ")]
+    return (errors or lines or [None])[-1]
+
+
 class Supervisor:
     def __init__(self, settings: Settings, impls: list[str] | None = None, source: list[str] | None = None,
-                 trainer: bool = False) -> None:
+                 trainer: bool = False, check: bool = True) -> None:
+        self.settings = settings
+        self._check = check
         self._tmp = tempfile.TemporaryDirectory(prefix="sims-up-")
         config = Path(self._tmp.name) / "settings.json"
         config.write_text(settings.model_dump_json(exclude_unset=True))  # unset stays unset: a zenoh config file keeps its say
+        replay = bool(source) and "replay" in (source or [])
         self.children = [
-            Child(name, [sys.executable, "-m", "sims", "run", *cmd, "--config", str(config)])
+            Child(name, [sys.executable, "-m", "sims", "run", *cmd, "--config", str(config)],
+                  once=replay and name == "bridge")
             for name, cmd in service_commands(settings, impls, source, trainer).items()
         ]
         self.stop = threading.Event()
+        self.gave_up: str | None = None  # the permanent error that stopped everything
         self._lock = threading.Lock()
+        self._env = {**os.environ, PARENT_ENV: str(os.getpid())}
 
     def _start(self, child: Child) -> None:
-        # errors (one line each) reach this terminal; the services print nothing else
-        child.proc = subprocess.Popen(child.argv, stdout=subprocess.DEVNULL)
+        # the services print nothing but errors and warnings, one line each: read them,
+        # pass each on, keep the last for the give-up message
+        child.proc = subprocess.Popen(child.argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                      env=self._env, text=True, errors="replace")
         child.started = time.monotonic()
+        child.error = None
+        lines: list[str] = []
+        child.reader = threading.Thread(target=self._read, args=(child, child.proc.stderr, lines),
+                                        name=f"stderr-{child.name}", daemon=True)
+        child.reader.start()
+
+    @staticmethod
+    def _read(child: Child, stream: IO[str], lines: list[str]) -> None:
+        for raw in stream:
+            line = raw.rstrip("\n")
+            if not line.strip():
+                continue
+            lines.append(line)
+            child.error = _last_error(lines)
+            if line not in child.shown:
+                child.shown.add(line)
+                print(line, file=sys.stderr, flush=True)
+        stream.close()
 
     def start(self) -> None:
+        if self._check:
+            check_endpoints(self.settings)
+            check_namespace_free(self.settings)
         # the arbiter and estimators first: the bridge's first frames then find them
         for child in reversed(self.children):
             self._start(child)
 
     def poll(self) -> None:
-        """Restart children that exited with an error (with backoff)."""
+        """Restart children that stopped (with backoff); give up on a permanent error."""
         with self._lock:
             for child in self.children:
-                if child.proc is None or self.stop.is_set():
+                if child.proc is None or child.done or self.stop.is_set():
                     continue
                 rc = child.proc.poll()
-                if rc is None or rc == 0:
+                if rc is None:
                     continue
+                ran = time.monotonic() - child.started
+                if child.reader is not None:
+                    child.reader.join(timeout=1.0)  # its last lines
+                    child.reader = None
+                    if child.once and rc == 0:
+                        child.done = True
+                        print(f"sims up: {child.name} finished its recording; not restarted", file=sys.stderr)
+                        continue
+                    if ran < QUICK_EXIT_S:
+                        child.failures.append((rc, child.error))
+                    else:
+                        child.failures.clear()
+                        child.restarts = 0  # it ran for a while: start the backoff over
+                    last = child.failures[-GIVE_UP_AFTER:]
+                    if len(last) == GIVE_UP_AFTER and len(set(last)) == 1:
+                        why = (child.error or f"exit {rc}").removeprefix("sims: error: ")
+                        self.gave_up = (f"{child.name} stopped {GIVE_UP_AFTER} times in a row within "
+                                        f"{QUICK_EXIT_S:g} s of starting, each with exit {rc}: {why}")
+                        self.stop.set()
+                        return
                 wait = RESTART_BACKOFF_S[min(child.restarts, len(RESTART_BACKOFF_S) - 1)]
-                if time.monotonic() - child.started > 10.0:
-                    child.restarts = 0  # it ran for a while: start the backoff over
                 if time.monotonic() - child.started < wait:
                     continue
-                print(f"sims up: {child.name} exited with {rc}; restarting", file=sys.stderr)
+                print(f"sims up: {child.name} exited with {rc}; restarting", file=sys.stderr, flush=True)
                 child.restarts += 1
                 self._start(child)
 
@@ -103,10 +242,17 @@ class Supervisor:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
+            for c in self.children:
+                if c.reader is not None:
+                    c.reader.join(timeout=1.0)
         self._tmp.cleanup()
 
     def __enter__(self) -> Supervisor:
-        self.start()
+        try:
+            self.start()
+        except BaseException:
+            self.shutdown()
+            raise
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -140,6 +286,8 @@ def up_in_process(settings: Settings, impls: list[str] | None = None, duration_s
                   trainer: bool = True, source: str = "sim", input_path: Path | None = None) -> int:
     from sims.runtime import Composition
 
+    check_endpoints(settings)
+    check_namespace_free(settings)
     services = in_process_services(settings, impls, source, input_path, trainer)
     print(f"sims up --in-process: {len(services)} services in one process, namespace {settings.namespace!r}; "
           "Ctrl-C stops", file=sys.stderr)
@@ -161,4 +309,8 @@ def up(settings: Settings, impls: list[str] | None = None, duration_s: float | N
             if deadline is not None and time.monotonic() >= deadline:
                 break
             sup.poll()
+            if sup.gave_up:
+                break
+    if sup.gave_up:
+        raise ServicesError(sup.gave_up)
     return 0

@@ -1,0 +1,142 @@
+"""`sims up` as a supervisor a user can rely on: conflicting endpoints and a second
+pipeline in one namespace refused before anything starts; a child that stops for any
+reason restarted and said so; a permanent error given up on with the child's own line
+and a non-zero exit; children that die with `sims up` even when it is killed outright;
+`sims ctl arbiter` that refuses an estimator nobody runs; `sims top` that shows which
+estimator drives the MSF. Real processes over real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from sims.runtime import Node
+from tests.conftest import run_cli
+from tests.test_live import Watch, _children
+
+pytestmark = pytest.mark.integration
+
+
+def lines_of(text: str) -> list[str]:
+    return [line for line in text.splitlines() if line.strip()]
+
+
+def wait_until(cond, timeout: float, step: float = 0.1) -> bool:  # noqa: ANN001
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+def test_conflicting_endpoints_are_refused_in_one_line(bus) -> None:
+    r = run_cli("up", "--no-trainer", "--duration", "4", "--listen", bus.endpoint, *bus.args, timeout=60)
+    assert r.returncode == 2, r.stderr
+    lines = lines_of(r.stderr)
+    assert len(lines) == 1 and "is also a --connect endpoint" in lines[0] and bus.endpoint in lines[0], lines
+
+
+def test_a_second_pipeline_in_one_namespace_is_refused(bus) -> None:
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        first = bus.start("up", "--no-trainer")
+        assert watch.wait_for(lambda: "msf-arbiter" in watch.services(), 30), watch.services()
+        t0 = time.monotonic()
+        r = run_cli("up", "--no-trainer", "--duration", "4", *bus.args, timeout=60)
+        assert r.returncode == 2, r.stderr
+        lines = lines_of(r.stderr)
+        assert len(lines) == 1 and "already has a pipeline" in lines[0] and bus.namespace in lines[0], lines
+        assert time.monotonic() - t0 < 4, "refused before starting anything"
+        # the same for the one-process composition; another namespace is free
+        r = run_cli("up", "--in-process", "--no-trainer", "--duration", "4", *bus.args, timeout=60)
+        assert r.returncode == 2 and "already has a pipeline" in r.stderr, r.stderr
+        assert first.poll() is None, "the first pipeline runs on"
+        arbiters = [k for k in watch.stats if k.startswith("msf-arbiter/")]
+        watch.serve(1.5)
+        assert [k for k in watch.stats if k.startswith("msf-arbiter/")] == arbiters, "one arbiter, the first"
+
+
+def test_a_service_that_exits_cleanly_is_restarted_and_it_is_said(bus) -> None:
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        up = bus.start("up", "--no-trainer")
+        assert watch.wait_for(lambda: "msf-arbiter" in watch.services(), 30), watch.services()
+        arbiter = [pid for pid, cmd in _children(up.pid).items() if "msf-arbiter" in cmd]
+        assert len(arbiter) == 1
+        before = {k for k in watch.stats if k.startswith("msf-arbiter/")}
+        os.kill(arbiter[0], signal.SIGTERM)  # a clean stop: exit 0
+        assert watch.wait_for(lambda: {k for k in watch.stats if k.startswith("msf-arbiter/")} - before, 20), \
+            bus.output(up)
+        assert "msf-arbiter exited with 0; restarting" in bus.output(up)
+        assert up.poll() is None
+
+
+def _profile_less(tmp_path: Path) -> list[str]:
+    return ["--user", "nobody", "--set", f"profiles_dir={tmp_path / 'profiles'}"]
+
+
+@pytest.mark.parametrize("case", ["bad-model", "user-without-profile", "missing-replay-input"])
+def test_a_permanent_error_is_given_up_with_the_childs_line(bus, tmp_path, case) -> None:
+    bad_model = tmp_path / "model.json"
+    bad_model.write_text('{"version": 1, "m": 2.0')
+    argv, needle = {
+        "bad-model": (["--model", str(bad_model)], "model file"),
+        "user-without-profile": (_profile_less(tmp_path), "no model in"),
+        "missing-replay-input": (["--source", "replay", "--input", str(tmp_path / "gone.mcap")], "not found"),
+    }[case]
+    t0 = time.monotonic()
+    r = run_cli("up", "--no-trainer", "--duration", "40", *argv, *bus.args, timeout=90)
+    took = time.monotonic() - t0
+    assert r.returncode == 2, (took, r.stderr)
+    last = lines_of(r.stderr)[-1]
+    assert last.startswith("sims: error: ") and "3 times in a row" in last and needle in last, r.stderr
+    assert "Traceback" not in r.stderr
+    assert took < 35, f"gave up after {took:.1f} s"
+
+
+def test_children_die_with_sims_up_even_by_kill_9(bus) -> None:
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        up = bus.start("up", "--no-trainer")
+        assert watch.wait_for(lambda: len(watch.services()) >= 4, 30), watch.services()
+        kids = list(_children(up.pid))
+        assert len(kids) == 6, kids
+        up.send_signal(signal.SIGKILL)
+        up.wait(timeout=5)
+
+        def gone(pid: int) -> bool:
+            try:
+                return "zombie" in Path(f"/proc/{pid}/status").read_text().lower() or \
+                    "State:\tZ" in Path(f"/proc/{pid}/status").read_text()
+            except FileNotFoundError:
+                return True
+
+        assert wait_until(lambda: all(gone(p) for p in kids), 8), [p for p in kids if not gone(p)]
+        n = len(watch.scales)
+        watch.serve(1.0)
+        assert len(watch.scales) == n, "nothing scales once sims up is gone"
+
+
+def test_ctl_refuses_an_estimator_that_is_not_running_and_top_shows_the_driving_one(bus) -> None:
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        bus.start("up", "--no-trainer", "--impl", "speed")
+        assert watch.wait_for(lambda: sum(1 for k in watch.stats if k.startswith("intent-estimator/")) >= 4, 30), \
+            sorted(watch.stats)
+        r = run_cli("ctl", "arbiter", "--estimator", "fixed", *bus.args, timeout=60)
+        assert r.returncode == 2, r.stderr
+        lines = lines_of(r.stderr)
+        assert len(lines) == 1 and "no 'fixed' estimator is running" in lines[0], lines
+        r = run_cli("ctl", "arbiter", *bus.args, timeout=60)
+        assert r.returncode == 0 and "arbiter estimator: fcm" in r.stdout, (r.stdout, r.stderr)
+        r = run_cli("ctl", "arbiter", "--estimator", "speed", *bus.args, timeout=60)
+        assert r.returncode == 0 and "arbiter estimator: speed" in r.stdout, (r.stdout, r.stderr)
+        # top asks nobody: it shows what the arbiter says it follows, not its own setting
+        r = run_cli("top", "--once", "--duration", "2.5", *bus.args, timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert "MSF driven by estimator speed" in r.stdout, r.stdout[-600:]
