@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import struct
 import threading
 import time
@@ -36,7 +37,7 @@ from sims.codec import encode
 from sims.config import load_settings
 from sims.foxglove import layout
 from sims.foxglove.channels import FOXGLOVE_SCHEMAS, ViewChannels, foxglove_schema
-from sims.messages import ARMS, Features, Header, Intent, KinematicsFrame, ModelUpdate, Scale, Stats
+from sims.messages import ARMS, FcmModel, Features, Header, Intent, KinematicsFrame, ModelUpdate, Scale, Stats
 from sims.offline import Pipeline, closed_loop_sim
 from sims.recording import RecordingWriter
 from sims.runtime import Node, free_port, instance_name
@@ -175,7 +176,7 @@ def test_foxglove_client_sees_every_channel_with_its_schema_and_the_bus_messages
         assert watch.wait_for(lambda: {"recorder", "foxglove"} <= set(stats_seen), 30), stats_seen
         bridge = bus.start("run", "bridge", "--source", "sim")
         assert watch.wait_for(lambda: len(frames) > 30, 30), "no kinematics from the simulated bridge"
-        model = load_model()
+        shipped = load_model()
         sent: dict[str, list[Any]] = defaultdict(list)
         untyped = f"sims/{ns}/lab/note"
         for seq in range(20):
@@ -185,7 +186,7 @@ def test_foxglove_client_sees_every_channel_with_its_schema_and_the_bus_messages
                                                            label=0, confidence=0.7, model_version=3)),
                     (keys.msf(ns), Scale(header=h, msf=0.3, msf_left=0.3, msf_right=0.25))]
             if seq == 0:
-                msgs.append((keys.model(ns, "left"), ModelUpdate(header=h, arm="left", model=model)))
+                msgs.append((keys.model(ns, "left"), ModelUpdate(header=h, arm="left", model=shipped)))
             for key, m in msgs:
                 node.publisher(key).put(encode(m))
                 sent[key].append(m)
@@ -248,9 +249,14 @@ def test_foxglove_client_sees_every_channel_with_its_schema_and_the_bus_messages
     stats = [Stats.model_validate_json(d) for _, d in client.messages[keys.stats_channel(ns, "bridge")]]
     assert stats and all(s.service == "bridge" for s in stats) and "bridge" in bridge_stats
 
-    # the recording (the recorder saw the same bus) has the channels the client saw
+    # the recording (the recorder saw the same bus) has the channels the client saw,
+    # and the settings and starting models the report shows
     with open(out, "rb") as f:
-        summary = make_reader(f).get_summary()
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert json.loads(meta["sims.settings"]["json"])["namespace"] == ns
+    assert {a: FcmModel.model_validate_json(meta["sims.model"][a]) for a in ARMS} == {a: shipped for a in ARMS}
     recorded = {c.topic for c in summary.channels.values()}
     live_only = {keys.stats_channel(ns, "test")}  # stats published after the recorder stopped, if any
     assert expected <= recorded
@@ -258,10 +264,17 @@ def test_foxglove_client_sees_every_channel_with_its_schema_and_the_bus_messages
     assert carried - recorded <= live_only, sorted(carried - recorded)
 
 
-def test_bad_port_is_one_line(bus) -> None:
+def test_bad_or_taken_port_is_one_line(bus) -> None:
     r = run_cli("foxglove", "--port", "70000", *bus.args, timeout=30)
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
     assert "not a TCP port" in r.stderr and "Traceback" not in r.stderr
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        r = run_cli("foxglove", "--port", str(port), "--duration", "1", *bus.args, timeout=30)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
+    assert f"cannot serve Foxglove on 127.0.0.1:{port}" in r.stderr and "Traceback" not in r.stderr
 
 
 # recordings, without Zenoh ------------------------------------------------------------
