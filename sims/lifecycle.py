@@ -115,6 +115,12 @@ def ctl_arbiter(settings: Settings, estimator: str | None) -> int:
     with Node(settings, "ctl", "cli") as node:
         reply = _ask_arbiter(node, {})  # also waits for discovery: the arbiter answers once we see it
         if estimator is not None and reply.ok is not None:
+            from services.intent_estimator.estimators import available
+
+            if estimator not in available():  # the arbiter answers that one: unknown, and what is known
+                reply = _ask_arbiter(node, {"estimator": estimator})
+                raise SimsError(f"arbiter refused: {reply.err.payload.to_string()}" if reply.ok is None
+                                else f"arbiter accepted an unknown estimator {estimator!r}")
             running = _estimators_running(node, settings.arms)
             missing = [arm for arm in settings.arms if estimator not in running.get(arm, set())]
             if missing:
