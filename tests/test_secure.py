@@ -97,6 +97,7 @@ class Lab:
         path.write_text(text)
         conf = zenoh.Config.from_file(str(path))
         conf.insert_json5("connect/timeout_ms", str(timeout_ms))  # the router may still be starting
+        conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 200}')
         s = zenoh.open(conf)
         self.sessions.append(s)
         return s
@@ -142,19 +143,23 @@ def wait_for(cond: Callable[[], bool], timeout: float) -> bool:
     return cond()
 
 
-def put_by_everyone(lab: Lab, key: str, expected: set[str]) -> set[str]:
-    """Every identity puts its name on ``key``; whose names reached the observer."""
-    got: list[str] = []
-    sub = lab.observer.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes().decode()))
+def put_by_everyone(lab: Lab, expected: dict[str, set[str]]) -> dict[str, set[str]]:
+    """Every identity puts its name on each key of ``expected``; for each key, whose
+    names reached the observer (``expected`` says whose the test waits for)."""
+    got: dict[str, set[str]] = {key: set() for key in expected}
+    subs = [lab.observer.declare_subscriber(key, lambda s, key=key: got[key].add(s.payload.to_bytes().decode()))
+            for key in expected]
     for ident in IDS:
         lab.session(ident)
     time.sleep(SETTLE_S)
-    for ident in IDS:
-        lab.session(ident).put(key, ident.encode())
-    wait_for(lambda: expected <= set(got), 3.0)
+    for key in expected:
+        for ident in IDS:
+            lab.session(ident).put(key, ident.encode())
+    wait_for(lambda: all(expected[k] <= got[k] for k in expected), 3.0)
     time.sleep(0.3)  # a refused put would have arrived by now
-    sub.undeclare()
-    return set(got)
+    for sub in subs:
+        sub.undeclare()
+    return got
 
 
 def test_only_the_arbiter_writes_the_msf_and_an_unknown_identity_reads_nothing(lab) -> None:
@@ -162,7 +167,7 @@ def test_only_the_arbiter_writes_the_msf_and_an_unknown_identity_reads_nothing(l
     heard_by_intruder: list[bytes] = []
     # a session apart from the intruder's own writes (a session hears its own puts)
     lab.hold(lab.open("intruder").declare_subscriber(key, lambda s: heard_by_intruder.append(s.payload.to_bytes())))
-    assert put_by_everyone(lab, key, {"msf-arbiter"}) == {"msf-arbiter"}
+    assert put_by_everyone(lab, {key: {"msf-arbiter"}}) == {key: {"msf-arbiter"}}
     assert heard_by_intruder == [], "an identity the router does not know may not even subscribe"
 
 
@@ -173,19 +178,17 @@ def test_only_the_arbiter_writes_the_msf_and_an_unknown_identity_reads_nothing(l
     (keys.model(NS, "left"), "trainer"),
 ], ids=["kinematics", "features", "intents", "models"])
 def test_only_the_pipelines_own_service_writes_its_output(lab, key, writer) -> None:
-    assert put_by_everyone(lab, key, {writer}) == {writer}
+    assert put_by_everyone(lab, {key: {writer}}) == {key: {writer}}
 
 
 def test_only_the_bridge_writes_the_robots_set_scale_and_the_console_its_topics(lab) -> None:
-    for key in SET_SCALE_KEYS:
-        assert put_by_everyone(lab, key, {"bridge"}) == {"bridge"}, key
-    for key in ROBOT_TOPIC_KEYS:
-        assert put_by_everyone(lab, key, {"dvrk-console"}) == {"dvrk-console"}, key
+    expected = {**{key: {"bridge"} for key in SET_SCALE_KEYS}, **{key: {"dvrk-console"} for key in ROBOT_TOPIC_KEYS}}
+    assert put_by_everyone(lab, expected) == expected
 
 
 def test_stats_under_a_service_name_only_from_that_service(lab) -> None:
-    for service in SERVICES:
-        assert put_by_everyone(lab, keys.stats(NS, service, "x"), {service}) == {service}, service
+    expected = {keys.stats(NS, service, "x"): {service} for service in SERVICES}
+    assert put_by_everyone(lab, expected) == expected
 
 
 def test_liveliness_tokens_under_a_service_name_only_from_that_service(lab) -> None:
