@@ -509,7 +509,7 @@ def _settings_html(tr: Trace, settings: Settings) -> str:
                           f"v{m['version']}, m={m['m']:g}, w={'/'.join(format(w, 'g') for w in m['weights'])}"
                           if f == "f1" else ""])
     parts.append(_table(mrows, ["arm", "feature", "fine centre", "neutral centre", "coarse centre", "model"],
-                        cls="num"))
+                        cls="num model"))
     return "".join(parts)
 
 
@@ -518,7 +518,7 @@ STYLE = ("body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;max-wid
          "padding-bottom:.2em;margin-top:1.6em}.note{color:#666;font-size:.9em;margin:.2em 0 .6em}"
          "table{border-collapse:collapse;margin:.4em 0 1em}td,th{padding:.25em .8em;border-bottom:1px solid #eee;"
          "text-align:left}table.num td:not(:first-child),table.num th:not(:first-child){text-align:right}"
-         "table.kv td:first-child{color:#555}img{max-width:100%;border:1px solid #ddd;margin:.4em 0}"
+         "table.model td:nth-child(2),table.model th:nth-child(2){text-align:left}table.kv td:first-child{color:#555}img{max-width:100%;border:1px solid #ddd;margin:.4em 0}"
          ".warn{color:#a50}figure{margin:0 0 1.2em}figcaption{color:#555;font-size:.9em}"
          "details pre{background:#f6f6f6;padding:1em;overflow-x:auto;font-size:.85em}")
 
