@@ -5,6 +5,11 @@ message's pydantic model, so a viewer can plot any field without knowing SIMS. T
 schema is made plain for viewers: references inlined, fixed-length tuples as arrays
 with ``items``, optional fields as the field's own type (a message leaves a field it
 does not have out rather than writing ``null``), so every property has one ``type``.
+``sims record`` writes, beside the keys, the viewer channels of
+:mod:`sims.foxglove.channels` (stats under stable names, the arms' transforms and poses,
+the 3-D scene; Foxglove's own schemas) with :meth:`RecordingWriter.write_record`, and
+the session's settings and starting models as metadata; the reader leaves the viewer
+channels out unless asked.
 
 Times: ``log_time`` is when the recorder received the message (its clock);
 ``publish_time`` is the message's source stamp (``header.stamp_ns``). Chunks are zstd
