@@ -2,9 +2,13 @@
 
 Per trial (a recording is cut where its time jumps by more than ``max_gap_s`` or a
 source restarts): metrics.json, metrics.txt (the same as a table), and per trial three
-PNGs: the MSF and the fused memberships over time per arm, the label timeline, the 3-D
-follower trajectory coloured by the applied MSF; plus report.html with all of it, the
-images embedded, one file to send.
+PNGs: the MSF, and per arm the fused memberships as shaded shares (smoothed) under a
+band of the label held; the label timeline (with the simulator's truth and the clutch
+where the source has them); the 3-D follower trajectory coloured by the applied MSF;
+plus report.html, one self-contained page: the results, the figures, then the settings
+and each arm's model (the recording's own when it carries them). A metric the source
+cannot have (a JIGSAWS trial's clutch, agreement without ground truth) says "not in
+this data", never 0.
 
 Labels, memberships and MSF come from the recording's intent and msf channels; a
 recording without them (a JIGSAWS import, a kinematics-only recording) gets them from
