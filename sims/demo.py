@@ -17,7 +17,8 @@ from sims import keys
 from sims.config import Settings
 from sims.messages import LABELS, Intent, KinematicsFrame, Scale, Stats
 from sims.runtime import Node, install_signal_handlers, percentile
-from sims.supervisor import Supervisor
+from sims.errors import ServicesError
+from sims.supervisor import Supervisor, check_endpoints, check_namespace_free
 
 
 class Observer:
@@ -171,6 +172,8 @@ class Recorder:
 
 def demo(settings: Settings, duration_s: float, quiet: bool = False, json_out: Path | None = None,
          record: Path | None = None) -> int:
+    check_endpoints(settings)
+    check_namespace_free(settings)  # before the observer and the recorder: they would watch the other one
     obs = Observer()
     stop_signal = False
     recorder: Recorder | None = None
@@ -205,13 +208,15 @@ def demo(settings: Settings, duration_s: float, quiet: bool = False, json_out: P
 
 def _run(settings: Settings, duration_s: float, quiet: bool, node: Node, obs: Observer) -> bool:
     """The services for ``duration_s`` with the live view; True if a signal ended it."""
-    with Supervisor(settings) as sup:
+    with Supervisor(settings, check=False) as sup:
         start = time.monotonic()
         tty = sys.stdout.isatty()
         next_view = start
         while time.monotonic() - start < duration_s and not node.stop.is_set():
             node.serve_until(time.time_ns() + 100_000_000)
             sup.poll()
+            if sup.gave_up:
+                raise ServicesError(sup.gave_up)
             now = time.monotonic()
             if not quiet and now >= next_view:
                 line = obs.view(now - start)

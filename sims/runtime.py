@@ -77,10 +77,11 @@ def zenoh_config(settings: Settings, service: str | None = None) -> zenoh.Config
     if z.secure is not None and z.mode != "router":
         z = z.model_copy(update={"mode": "client", "listen": [], "connect": z.connect or [DEFAULT_SECURE_ENDPOINT]})
     if z.config_file is not None:
+        _check_nesting(z.config_file)
         try:
             conf = zenoh.Config.from_file(str(z.config_file))
         except Exception as exc:  # zenoh raises ZError with the parser's message
-            raise ConfigError(f"setting 'zenoh.config_file': cannot load {z.config_file}: {exc}") from None
+            raise ConfigError(f"setting 'zenoh.config_file': cannot load {z.config_file}: {_one_line(exc)}") from None
     else:
         conf = zenoh.Config()
     from_file = z.config_file is not None
@@ -122,6 +123,41 @@ def zenoh_config(settings: Settings, service: str | None = None) -> zenoh.Config
     except Exception as exc:
         raise ConfigError(f"zenoh settings rejected: {exc}") from None
     return conf
+
+
+MAX_CONFIG_DEPTH = 64  # a real zenoh config nests about 6 deep
+
+
+def _check_nesting(path) -> None:  # noqa: ANN001
+    """Zenoh's JSON5 parser recurses without a limit and a file nested some thousands
+    deep crashes the process (SIGSEGV): refuse one nested deeper than any config."""
+    import re
+
+    try:
+        text = open(path, "rb").read().decode("utf-8", "replace")
+    except OSError:
+        return  # zenoh's own error names the file
+    # strings and comments out of the way (a string may hold brackets, a comment quotes)
+    text = re.sub(r"""//[^\n]*|/\*.*?\*/|"(?:\\.|[^"\\])*"|'(?:\\.|[^'\\])*'""", "", text, flags=re.S)
+    depth = 0
+    for ch in text:
+        if ch in "[{":
+            depth += 1
+            if depth > MAX_CONFIG_DEPTH:
+                raise ConfigError(f"setting 'zenoh.config_file': {path} is nested more than {MAX_CONFIG_DEPTH} deep: "
+                                  "not a zenoh config")
+        elif ch in "]}":
+            depth -= 1
+
+
+def _one_line(exc: Exception) -> str:
+    """Zenoh's parser errors draw the offending line over several; the position and
+    what was expected, on one, without the Rust source location."""
+    parts = [p.strip(" |") for p in str(exc).splitlines()]
+    where = next((p[3:].strip() for p in parts if p.startswith("-->")), None)
+    what = next((p[1:].strip() for p in parts if p.startswith("=")), None) or next((p for p in parts if p), "")
+    what = what.split(" at /", 1)[0].rstrip(".")
+    return f"at {where}: {what}" if where else what
 
 
 def percentile(values, q: float) -> float | None:  # noqa: ANN001

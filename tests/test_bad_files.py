@@ -177,6 +177,8 @@ def test_every_file_reading_command_answers_a_bad_file_with_one_line(tmp_path, g
             commands.append(["import", "jigsaws", str(path), "--out", str(out / f"import-{name}")])
         if name.endswith(".mcap"):
             commands.append(["replay", str(path), "--as-fast-as-possible", *bus])
+        if not cut:  # the bridge reads its whole input before it goes live
+            commands.append(["run", "bridge", "--source", "replay", "--input", str(path), *bus])
         for argv in commands:
             # train may find too little in what a cut file holds: an error is fine there too
             check(argv, may_succeed=cut and argv[0] in ("offline", "report", "replay", "train"))
@@ -185,6 +187,10 @@ def test_every_file_reading_command_answers_a_bad_file_with_one_line(tmp_path, g
         path.write_bytes(data)
         check(["offline", str(good["txt"]), "--out", str(out / "m.csv"), "--model", str(path)], False)
         check(["config", "show", "--config", str(path)], name == "empty.json")  # no settings: the defaults
+    for name, data in json_variants().items():  # a zenoh config file is JSON5
+        path = bad / f"{name}5"
+        path.write_bytes(data)
+        check(["health", "msf-arbiter", "--timeout", "0.2", "--zenoh-config", str(path), *bus], False)
     for name, data in toml_variants().items():
         path = bad / name
         path.write_bytes(data)

@@ -52,9 +52,11 @@ def test_a_second_pipeline_in_one_namespace_is_refused(bus) -> None:
         lines = lines_of(r.stderr)
         assert len(lines) == 1 and "already has a pipeline" in lines[0] and bus.namespace in lines[0], lines
         assert time.monotonic() - t0 < 4, "refused before starting anything"
-        # the same for the one-process composition; another namespace is free
+        # the same for the one-process composition and for sims demo (before its recorder starts)
         r = run_cli("up", "--in-process", "--no-trainer", "--duration", "4", *bus.args, timeout=60)
         assert r.returncode == 2 and "already has a pipeline" in r.stderr, r.stderr
+        r = run_cli("demo", "--duration", "4", "--quiet", "--no-record", *bus.args, timeout=60)
+        assert r.returncode == 2 and len(lines_of(r.stderr)) == 1 and "already has a pipeline" in r.stderr, r.stderr
         assert first.poll() is None, "the first pipeline runs on"
         arbiters = [k for k in watch.stats if k.startswith("msf-arbiter/")]
         watch.serve(1.5)

@@ -1,7 +1,7 @@
 """The SIMS layout for Foxglove and Lichtblick (docs/foxglove/sims-layout.json).
 
 Written in the layout file format both apps import (``configById`` + a ``layout``
-mosaic tree of panel ids, as Foxglove's "Import from file" and Lichtblick's layout menu
+mosaic tree of panel ids, a panel's title in ``foxglovePanelTitle``, as Foxglove's "Import from file" and Lichtblick's layout menu
 take it); the newer format of ``foxglove.layouts`` in Foxglove's SDK is not read by
 Lichtblick. Topics are quoted in message paths (``"sims/default/msf".msf``): SIMS
 topics have no leading slash and their service names have hyphens.
@@ -44,7 +44,7 @@ def _series(value: str, label: str, colour: str | None = None) -> dict[str, Any]
 
 
 def _plot(title: str, series: list[dict[str, Any]], lo: float | None = None, hi: float | None = None) -> dict[str, Any]:
-    cfg: dict[str, Any] = {"title": title, "paths": series, "showXAxisLabels": True, "showYAxisLabels": True,
+    cfg: dict[str, Any] = {"foxglovePanelTitle": title, "paths": series, "showXAxisLabels": True, "showYAxisLabels": True,
                            "showLegend": True, "legendDisplay": "top", "showPlotValuesInLegend": True,
                            "isSynced": True, "xAxisVal": "timestamp", "followingViewWidth": 30}
     if lo is not None:
@@ -68,6 +68,7 @@ def layout(ns: str = "default", impl: str = "fcm") -> dict[str, Any]:
             _series(path(msf, "msf_right"), "right arm", COLOURS["right"]),
         ]),
         "StateTransitions!labels": {
+            "foxglovePanelTitle": "Labels (fine, neutral, coarse)",
             "paths": [{"value": path(intent[a], "label"), "timestampMethod": "receiveTime", "label": f"{a} label"}
                       for a in ARMS],
             "isSynced": True, "showPoints": False,
@@ -79,6 +80,7 @@ def layout(ns: str = "default", impl: str = "fcm") -> dict[str, Any]:
             _series(path(intent[a], "confidence"), "confidence", "#ff7f00"),
         ], 0.0, 1.0) for a in ARMS},
         "3D!arms": {
+            "foxglovePanelTitle": "The four arms; tools coloured by the applied MSF",
             "followTf": WORLD, "followMode": "follow-none",
             "cameraState": {"distance": 0.35, "perspective": True, "phi": 55, "thetaOffset": 40, "fovy": 45,
                             "near": 0.001, "far": 100, "target": [0, 0, -0.08], "targetOffset": [0, 0, 0],
@@ -95,7 +97,7 @@ def layout(ns: str = "default", impl: str = "fcm") -> dict[str, Any]:
                                 "divisions": 25, "lineWidth": 0.5, "color": "#248eff40",
                                 "position": [0, 0, -0.15], "rotation": [0, 0, 0], "order": 1}},
         },
-        "Table!health": {"topicPath": path(keys.view(ns, "health"), "services")},
+        "Table!health": {"foxglovePanelTitle": "Service health", "topicPath": path(keys.view(ns, "health"), "services")},
         "Plot!steps": _plot("Step time p99 (µs)", [
             _series(path(keys.stats_channel(ns, "feature-extractor", a), "step_us_p99"), f"features {a}")
             for a in ARMS
