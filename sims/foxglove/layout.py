@@ -3,8 +3,8 @@
 Written in the layout file format both apps import (``configById`` + a ``layout``
 mosaic tree of panel ids, a panel's title in ``foxglovePanelTitle``, as Foxglove's "Import from file" and Lichtblick's layout menu
 take it); the newer format of ``foxglove.layouts`` in Foxglove's SDK is not read by
-Lichtblick. Topics are quoted in message paths (``"sims/default/msf".msf``): SIMS
-topics have no leading slash and their service names have hyphens.
+Lichtblick. Message paths name their topic as the apps do (``sims/default/msf.msf_left``:
+a topic of ``[a-zA-Z0-9_/-]`` needs no quotes).
 
 Panels: the MSF (applied and per arm), each arm's label by name over time, the fused
 memberships (fine, neutral, coarse) and confidence per arm, the 3-D view (the four arms'
@@ -18,6 +18,7 @@ and service health (a table of every service and the step times).
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -32,8 +33,11 @@ COLOURS = {"fine": "#2b83ba", "neutral": "#9e9e9e", "coarse": "#d7191c", "applie
 
 
 def path(topic: str, field: str) -> str:
-    """A message path with the topic quoted."""
-    return f'"{topic}".{field}'
+    """A message path: the topic as Foxglove and Lichtblick write it (quoted only when it
+    has characters beyond ``[a-zA-Z0-9_/-]``, their ``quoteTopicNameIfNeeded``)."""
+    if not re.fullmatch(r"[a-zA-Z0-9_/-]+", topic):
+        topic = '"' + re.sub(r'([\\"])', r"\\\1", topic) + '"'
+    return f"{topic}.{field}"
 
 
 def _series(value: str, label: str, colour: str | None = None) -> dict[str, Any]:
@@ -139,8 +143,8 @@ def topics(doc: dict[str, Any]) -> set[str]:
         elif isinstance(x, list):
             for v in x:
                 walk(v)
-        elif isinstance(x, str) and x.startswith('"') and '".' in x:
-            found.add(x[1:x.index('".')])
+        elif isinstance(x, str) and x.startswith(keys.ROOT + "/") and "." in x:
+            found.add(x.split(".", 1)[0])  # SIMS topics need no quotes (path() above)
 
     walk(doc["configById"])
     return found
