@@ -241,3 +241,31 @@ def test_a_late_estimator_catches_up_one_version_at_a_time(bus) -> None:
         assert watch.wait_for(caught_up, 20), _stat(watch, "intent-estimator")
         assert sorted(set(asked)) == [1, 2, 3, 4]  # v1 (shipped) asks after 1, then after each swap
         assert _stat(watch, "intent-estimator").extra["model_swaps"] == 3
+
+
+def test_a_model_with_weights_5_5_5_works_live_and_gives_the_offline_trace(bus, tmp_path) -> None:
+    # before: every Intent had scores above 1, the arbiter dropped each as 'schema' and
+    # the MSF sat fail-safe, while `sims offline` wrote scores up to 4.44
+    from services.intent_estimator.fcm import load_model
+    from tests.test_live import SAME, read_trace
+
+    model = tmp_path / "five.json"
+    model.write_text(load_model().model_copy(update={"weights": (5.0, 5.0, 5.0)}).model_dump_json())
+    recording = tmp_path / "run.kin"
+    assert run_cli("sim", "--duration", "3", "--seed", "5", "--out", str(recording)).returncode == 0  # a coarse phase
+    offline = tmp_path / "offline.csv"
+    r = run_cli("offline", str(recording), "--out", str(offline), "--model", str(model), *SAME)
+    assert r.returncode == 0, r.stderr
+    expected = read_trace(offline)
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        for argv in PIPELINE:
+            bus.start(*argv, "--model", str(model), *SAME)
+        assert watch.wait_for(lambda: len(watch.stats) >= 5, 30), sorted(watch.stats)
+        replay = bus.start("run", "bridge", "--source", "replay", "--input", str(recording), *SAME)
+        assert watch.wait_for(lambda: replay.poll() is not None and len(watch.msf) >= len(expected), 30)
+        watch.serve(0.5)
+        dropped = {k: v for s in watch.stats.values() for k, v in s.dropped.items()}
+    assert not dropped, dropped
+    assert max(expected.values()) > 0.25  # the MSF moved: not a fail-safe trace
+    assert {s: watch.msf.get(s) for s in expected} == expected
