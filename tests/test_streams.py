@@ -124,8 +124,12 @@ def test_extractor_refuses_kinematics_out_of_range(bad):
     ex = FeatureExtractor("left")
     assert _extract(ex, _frame(0, 0.0, lv=(bad, 0.0, 0.0))) == "out_of_range"
     f = _frame(1, 1 / 60)
-    far = f.model_copy(update={"right": ArmKinematics(leader=_side(pos=(0.0, bad, 0.0)), follower=_side())})
-    assert _extract(ex, far) == "out_of_range"
+    # a position, where the velocity comes from a finite difference of positions
+    far = Side(position=(0.0, bad, 0.0), rotation=IDENTITY, velocity=None)
+    assert _extract(ex, f.model_copy(update={"right": ArmKinematics(leader=far, follower=_side())})) == "out_of_range"
+    # this arm's tool axis (the third column of its rotation)
+    axis = Side(position=(0.0, 0.0, 0.0), rotation=(1.0, 0.0, bad, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), velocity=(0.1, 0, 0))
+    assert _extract(ex, f.model_copy(update={"left": ArmKinematics(leader=axis, follower=_side())})) == "out_of_range"
     assert isinstance(_extract(ex, _frame(2, 2 / 60, lv=(KINEMATICS_LIMIT, 0, 0))), tuple)  # the limit itself is in
 
 

@@ -13,9 +13,10 @@ by the MSF, so computing on it would feed the MSF back into its own input).
 
 A frame is admitted first (:meth:`FeatureExtractor.admit`, live and offline alike): by
 the seq and source rule of ``sims/streams.py`` (a restart of the stream starts the
-velocity filter and the f3 window afresh), and only if every number in it is within
-``KINEMATICS_LIMIT`` (1e3 m, m/s): no dVRK moves near that, and within it no feature
-can overflow to inf or NaN (an input of 1e308 would).
+velocity filter and the f3 window afresh), and only if every number the features use
+(both arms' velocities, or positions for a finite difference, and this arm's tool axis)
+is within ``KINEMATICS_LIMIT`` (1e3 m, m/s): no dVRK moves near that, and within it no
+feature can overflow to inf or NaN (an input of 1e308 would).
 """
 
 from __future__ import annotations
@@ -63,25 +64,8 @@ class FeatureParams:
     seq_window: int = 1000
 
 
-def _side_in_range(side: Side, limit: float = KINEMATICS_LIMIT) -> bool:
-    for x in side.position:
-        if not -limit <= x <= limit:  # NaN fails too
-            return False
-    for x in side.rotation:
-        if not -limit <= x <= limit:
-            return False
-    if side.velocity is not None:
-        for x in side.velocity:
-            if not -limit <= x <= limit:
-                return False
-    return True
-
-
-def frame_in_range(frame: KinematicsFrame) -> bool:
-    """Every number of both arms, leader and follower, within KINEMATICS_LIMIT."""
-    return all(
-        _side_in_range(a.leader) and _side_in_range(a.follower) for a in (frame.left, frame.right)
-    )
+def _in_range(values: tuple[float, ...], limit: float = KINEMATICS_LIMIT) -> bool:
+    return -limit <= min(values) and max(values) <= limit
 
 
 class _Velocity:
@@ -131,7 +115,13 @@ class FeatureExtractor:
         """None if ``frame`` may be turned into features (call :meth:`update` next), else
         why not: OUT_OF_RANGE or a refusal of the seq and source rule. ``now_ns``: the
         arrival clock live, the frame's stamp offline."""
-        if not frame_in_range(frame):
+        # what the features use: both arms' velocity (or positions, for a finite
+        # difference) on the chosen side, and this arm's tool axis
+        left, right = frame.left, frame.right
+        ls, rs = (left.leader, right.leader) if self._leader else (left.follower, right.follower)
+        lv, rv, rot = ls.velocity, rs.velocity, (ls if self._is_left else rs).rotation
+        if not (_in_range(ls.position if lv is None else lv) and _in_range(rs.position if rv is None else rv)
+                and _in_range((rot[2], rot[5], rot[8]))):
             return OUT_OF_RANGE
         h = frame.header
         verdict = self.gate.check(h.source, h.seq, now_ns)
