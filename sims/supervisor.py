@@ -59,7 +59,7 @@ def follow_parent() -> None:
 
     The kernel sends the signal when the parent (the thread that forked us) exits; a
     parent that died before this call is seen by the parent pid having changed."""
-    parent = os.environ.get(PARENT_ENV)
+    parent = os.environ.pop(PARENT_ENV, None)  # not for what this process starts in turn
     if not parent or not sys.platform.startswith("linux"):
         return
     libc = ctypes.CDLL(None, use_errno=True)

@@ -78,6 +78,16 @@ def test_a_service_that_exits_cleanly_is_restarted_and_it_is_said(bus) -> None:
         assert up.poll() is None
 
 
+def test_a_replay_bridge_that_reaches_the_end_is_not_replayed_again(bus, tmp_path) -> None:
+    kin = tmp_path / "short.kin"
+    assert run_cli("sim", "--duration", "1", "--out", str(kin)).returncode == 0
+    r = run_cli("up", "--no-trainer", "--duration", "9", "--source", "replay", "--input", str(kin), *bus.args,
+                timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "bridge finished its recording; not restarted" in r.stderr, r.stderr
+    assert "bridge exited" not in r.stderr, r.stderr
+
+
 def _profile_less(tmp_path: Path) -> list[str]:
     return ["--user", "nobody", "--set", f"profiles_dir={tmp_path / 'profiles'}"]
 
