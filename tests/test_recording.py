@@ -22,6 +22,7 @@ from tests.conftest import jigsaws_files, needs_jigsaws, run_cli
 from tests.jsonschema_subset import check_structure, validate
 
 NS = "rec"
+NS_DEFAULT = "default"
 
 
 def sim_frames(seconds: float = 4.0, seed: int = 1) -> list[KinematicsFrame]:
@@ -305,8 +306,19 @@ def test_report_of_a_jigsaws_trial_says_what_is_not_in_the_data(tmp_path) -> Non
     src = jigsaws_files()[0]
     r = run_cli("import", "jigsaws", str(src), "--out", str(tmp_path / "mcap"))
     assert r.returncode == 0, r.stderr
+    recording = tmp_path / "mcap" / f"{src.stem}.mcap"
+    from tests.test_foxglove import check_channel, validator
+
+    with open(recording, "rb") as f:  # the kinematics and the arms for Foxglove's 3-D panel, each valid
+        seen: dict = {}
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.topic not in seen:
+                check_channel(schema.name, channel.message_encoding, schema.encoding, schema.data)
+                seen[channel.topic] = validator(schema.data)
+            seen[channel.topic].validate(json.loads(message.data))
+    assert keys.view(NS_DEFAULT, "tf", "left", "follower") in seen and keys.kinematics(NS_DEFAULT) in seen
     out = tmp_path / "rep"
-    r = run_cli("report", str(tmp_path / "mcap" / f"{src.stem}.mcap"), "--out", str(out))
+    r = run_cli("report", str(recording), "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert "0 presses" not in r.stdout and "clutch                        not in this data" in r.stdout
     result = json.loads((out / "metrics.json").read_text())
