@@ -17,7 +17,7 @@ from sims import keys
 from sims.config import Settings
 from sims.messages import LABELS, Intent, KinematicsFrame, Scale, Stats
 from sims.runtime import Node, install_signal_handlers, percentile
-from sims.errors import ServicesError
+from sims.errors import InputError, ServicesError
 from sims.supervisor import Supervisor, check_endpoints, check_namespace_free
 
 
@@ -174,6 +174,8 @@ def demo(settings: Settings, duration_s: float, quiet: bool = False, json_out: P
          record: Path | None = None) -> int:
     check_endpoints(settings)
     check_namespace_free(settings)  # before the observer and the recorder: they would watch the other one
+    if record is not None and record.exists():
+        raise InputError(f"{record} exists: a recording is never overwritten (choose another --record PATH)")
     obs = Observer()
     stop_signal = False
     recorder: Recorder | None = None

@@ -312,6 +312,12 @@ def test_recordings_are_never_overwritten_without_force(tmp_path, good, capsys, 
     assert outcome([*argv, "--force"], capsys, caplog)[0] == 0 and len(read_frames(kin)) == 30
     with pytest.raises(InputError, match="exists"):
         RecordingWriter(good["mcap"], NS)
+    # sims demo's --record, before anything starts
+    argv = ["demo", "--duration", "1", "--quiet", "--record", str(good["mcap"]),
+            "--connect", f"tcp/127.0.0.1:{free_port()}", "--namespace", f"ow{os.getpid()}"]
+    rc, lines = outcome(argv, capsys, caplog)
+    assert_one_line(argv, rc, lines, may_succeed=False)
+    assert "never overwritten" in lines[0]
 
 
 def test_record_refuses_an_existing_file_in_one_line(tmp_path) -> None:
