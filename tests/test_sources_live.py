@@ -269,3 +269,38 @@ def test_a_model_with_weights_5_5_5_works_live_and_gives_the_offline_trace(bus, 
     assert not dropped, dropped
     assert max(expected.values()) > 0.25  # the MSF moved: not a fail-safe trace
     assert {s: watch.msf.get(s) for s in expected} == expected
+
+
+def test_an_mcap_replayed_twice_by_sims_replay_gives_fresh_scales_both_times(bus, tmp_path) -> None:
+    # `sims replay` republishes the recorded frames unchanged (their seqs, stamps and source
+    # identity): the second time the arms have gone stale, so they start afresh
+    from bridge_dvrk.replay import read_recording
+    from sims.messages import Scale
+    from sims.recording import RecordingWriter
+
+    kin = tmp_path / "run.kin"
+    assert run_cli("sim", "--duration", "3", "--seed", "5", "--out", str(kin)).returncode == 0
+    frames = read_recording(kin)
+    mcap = tmp_path / "run.mcap"
+    with RecordingWriter(mcap, "recorded") as writer:
+        for f in frames:
+            writer.write(keys.kinematics("recorded"), f, f.header.stamp_ns)
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        arrived: list[tuple[str, float, bool]] = []
+        node.subscribe(keys.kinematics(node.ns), KinematicsFrame, lambda f: arrived.append(("frame", time.monotonic(), False)))
+        node.subscribe(keys.msf(node.ns), Scale, lambda s: arrived.append(("scale", time.monotonic(), s.failsafe)))
+        for argv in PIPELINE:
+            bus.start(*argv)
+        assert watch.wait_for(lambda: len(watch.stats) >= 5, 30), sorted(watch.stats)
+        for attempt in range(2):
+            k0 = len(arrived)
+            p = bus.start("replay", str(mcap))
+            assert watch.wait_for(lambda: p.poll() is not None, 30)
+            watch.serve(0.5)
+            assert p.returncode == 0, bus.output(p)
+            got = arrived[k0:]
+            first_frame = next(t for kind, t, _ in got if kind == "frame")
+            fresh = [t for kind, t, failsafe in got if kind == "scale" and not failsafe]
+            assert len(fresh) >= 0.9 * len(frames), (attempt, len(fresh))  # before: 0 the second time
+            assert fresh[0] - first_frame < RECOVERY_S
