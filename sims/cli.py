@@ -216,6 +216,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the SIMS layout for this namespace to FILE and exit")
     _common(p)
 
+    p = sub.add_parser("recover", help="rewrite a damaged recording (cut by kill -9, a corrupt chunk) as a "
+                       "finished one that every MCAP reader opens")
+    p.add_argument("input", type=Path, help="the damaged MCAP recording (left as it is)")
+    p.add_argument("out", type=Path, help="the recovered MCAP recording to write")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    _common(p, zenoh=False)
+
     p = sub.add_parser("report", help="the paper's metrics and plots from an MCAP recording")
     p.add_argument("input", type=Path, help="the MCAP recording")
     p.add_argument("--out", type=Path, required=True, help="directory for metrics.json, PNGs, report.html")
@@ -372,7 +379,7 @@ def dispatch(args: argparse.Namespace) -> int:
         from sims.foxglove.server import serve
 
         return serve(settings, args.host, args.port, args.duration)
-    if args.command in ("record", "replay", "import", "topics", "top", "report"):
+    if args.command in ("record", "replay", "import", "topics", "top", "report", "recover"):
         return _tools(args, settings)
     raise AssertionError(args.command)
 
@@ -406,6 +413,13 @@ def _tools(args: argparse.Namespace, settings: Settings) -> int:
         from sims.top import top
 
         return top(settings, once=args.once, duration_s=args.duration, wide=args.wide)
+    elif args.command == "recover":
+        from sims.recording import recover
+
+        reader, n = recover(args.input, args.out, overwrite=args.force)
+        of = "" if reader.total is None else f" of {reader.total}"
+        state = "finished" if reader.complete and not reader.warnings else "damaged"
+        print(f"recovered {n}{of} messages from {args.input} ({state}) -> {args.out}", file=sys.stderr)
     elif args.command == "report":
         from sims.report import report
 

@@ -242,6 +242,7 @@ class RecordingReader:
         self.complete = False
         self.read = 0  # every message read, selected or not
         self.total: int | None = None  # how many the summary says the file holds
+        self.channels: dict[str, tuple[Channel, Schema | None]] = {}  # per topic, as read
         if not self.path.exists():
             raise InputError(f"input file not found: {self.path}")
         try:
@@ -330,6 +331,7 @@ class RecordingReader:
             channels[record.id] = record
             schema = schemas.get(record.schema_id)
             self.topics[record.topic] = schema.name if schema else ""
+            self.channels[record.topic] = (record, schema)
             model = keys.message_type(record.topic)
             if schema is None or model is None or schema.name != schema_name(model):
                 model = None
@@ -378,6 +380,58 @@ class RecordingReader:
             self.warnings.append("; ".join(damage) + f"; recovered {self.read}{of} messages{share}")
             if self.counts:  # else nothing came out: the caller's error carries it
                 log.warning("%s: %s", self.path, self.warnings[-1])
+
+
+def recover(src: Path | str, dst: Path | str, overwrite: bool = False) -> tuple[RecordingReader, int]:
+    """A damaged recording (cut by ``kill -9``: no summary, index or footer; a corrupt
+    chunk) rewritten as a finished one: every message that can be read, unchanged (data,
+    times, channel, schema), the metadata, and a summary and index, so that any MCAP
+    reader opens it, not only a stream reader. Returns the reader (what was wrong, how
+    many the source held) and how many messages were written."""
+    reader = RecordingReader(src)
+    dst = Path(dst)
+    if dst.exists() and dst.resolve() == Path(src).resolve():
+        raise InputError(f"{dst}: recover writes a new file; give another name than the input")
+    try:
+        f = open(dst, "wb" if overwrite else "xb")
+    except FileExistsError:
+        raise InputError(refuse_overwrite(dst)) from None
+    except OSError as exc:
+        raise InputError(f"cannot write {dst}: {exc.strerror or exc}") from None
+    n = 0
+    try:
+        with f:
+            writer = Writer(f, compression=CompressionType.ZSTD)
+            writer.start(library=f"sims {sims.__version__}")
+            schema_ids: dict[tuple[str, str, bytes], int] = {}
+            channel_ids: dict[str, int] = {}
+            for rec in reader.messages(decode=False):
+                cid = channel_ids.get(rec.topic)
+                if cid is None:
+                    channel, schema = reader.channels[rec.topic]
+                    sid = 0
+                    if schema is not None:
+                        key = (schema.name, schema.encoding, schema.data)
+                        if key not in schema_ids:
+                            schema_ids[key] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                        sid = schema_ids[key]
+                    cid = channel_ids[rec.topic] = writer.register_channel(
+                        channel.topic, channel.message_encoding, sid, dict(channel.metadata))
+                writer.add_message(cid, log_time=rec.log_time_ns, data=rec.message,
+                                   publish_time=rec.publish_time_ns, sequence=n & 0xFFFFFFFF)
+                n += 1
+            if n == 0:
+                raise InputError(f"{src}: no message could be read{reader.why()}")
+            for name, meta in reader.metadata.items():
+                writer.add_metadata(name, meta)
+            writer.add_metadata("sims.recovered", {
+                "from": str(src), "recovered": str(n), "of": "unknown" if reader.total is None else str(reader.total),
+                "damage": "; ".join(reader.warnings) or "none"})
+            writer.finish()
+    except BaseException:
+        dst.unlink(missing_ok=True)  # half a file helps nobody; the source is untouched
+        raise
+    return reader, n
 
 
 def is_recording(path: Path | str) -> bool:

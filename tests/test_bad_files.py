@@ -177,11 +177,12 @@ def test_every_file_reading_command_answers_a_bad_file_with_one_line(tmp_path, g
             commands.append(["import", "jigsaws", str(path), "--out", str(out / f"import-{name}")])
         if name.endswith(".mcap"):
             commands.append(["replay", str(path), "--as-fast-as-possible", *bus])
+            commands.append(["recover", str(path), str(out / f"recovered-{name}")])
         if not cut:  # the bridge reads its whole input before it goes live
             commands.append(["run", "bridge", "--source", "replay", "--input", str(path), *bus])
         for argv in commands:
             # train may find too little in what a cut file holds: an error is fine there too
-            check(argv, may_succeed=cut and argv[0] in ("offline", "report", "replay", "train"))
+            check(argv, may_succeed=cut and argv[0] in ("offline", "report", "replay", "train", "recover"))
     for name, data in json_variants().items():
         path = bad / name
         path.write_bytes(data)
@@ -285,6 +286,34 @@ def test_a_recording_cut_by_kill_has_no_index_and_reads_with_a_count(tmp_path) -
     assert len(got) > 0.9 * summary.statistics.message_count
     assert not r.complete
     assert any(f"recovered {len(got)} messages" in w and "no index" in w for w in r.warnings), r.warnings
+
+
+def test_sims_recover_makes_a_cut_recording_readable_by_any_mcap_reader(tmp_path, capsys, caplog) -> None:
+    frames = sim_frames(3.0)
+    path = tmp_path / "s.mcap"
+    write_session(path, frames, chunk_size=16 * 1024)
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    cut = tmp_path / "cut.mcap"  # kill -9 in the middle of the third chunk
+    cut.write_bytes(data[: chunks[2].chunk_start_offset + chunks[2].chunk_length // 2])
+    with open(cut, "rb") as f, pytest.raises(Exception):  # noqa: B017 - whatever mcap's seeking reader raises
+        list(make_reader(f).iter_messages())
+    out = tmp_path / "fixed.mcap"
+    rc, lines = outcome(["recover", str(cut), str(out)], capsys, caplog)
+    assert rc == 0 and len(lines) == 2 and "recovered" in lines[-1], lines
+    expected = [(m.topic, m.log_time_ns, m.message) for m in RecordingReader(cut).messages(decode=False)]
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        got = [(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages(log_time_order=False)]
+        assert reader.get_summary().statistics.message_count == len(got)
+    assert got == expected and len(got) > 0
+    again = RecordingReader(out)
+    kin = [r.message for r in again.messages() if r.topic == keys.kinematics(NS)]
+    assert again.complete and not again.warnings and kin == frames[: len(kin)]
+    assert again.metadata["sims.recovered"]["recovered"] == str(len(got))
+    rc, lines = outcome(["recover", str(cut), str(out)], capsys, caplog)
+    assert rc == 2 and "never overwritten" in lines[-1], lines
 
 
 def test_recordings_are_never_overwritten_without_force(tmp_path, good, capsys, caplog) -> None:
