@@ -9,8 +9,9 @@ its arrival time (monotonic seconds, passed in: pure, no clock) and builds the f
   extractor differentiates positions rather than trusting an old twist;
 - ``stale`` when any pose is older than ``input_timeout_s``: the frame still goes out
   (the pipeline then fails safe) but is never passed off as fresh;
-- clutch and following are events, not streams (the console publishes them on change),
-  so they hold their last value and never go stale; following is True until told.
+- clutch and following are events, not streams (the console publishes them on change,
+  latched), so they hold their last value and never go stale; following is False until
+  told (the teleop starts not following), the clutch released.
 
 No frame exists until every pose has arrived once: there is nothing true to put in it.
 """
@@ -29,7 +30,8 @@ class FrameAssembler:
         self.input_timeout_s = input_timeout_s
         self._pose: dict[tuple[str, str], tuple[Vec3, Rot9, float]] = {}
         self._velocity: dict[tuple[str, str], tuple[Vec3, float]] = {}
-        self._following: dict[str, bool] = {arm: True for arm in ARMS}
+        self._following: dict[str, bool] = {arm: False for arm in ARMS}
+        self.following_known: set[str] = set()
         self._gripper: dict[str, tuple[float, float]] = {}
         self.clutch = False
 
@@ -45,6 +47,14 @@ class FrameAssembler:
 
     def following(self, arm: Arm, following: bool) -> None:
         self._following[arm] = following
+        self.following_known.add(arm)
+
+    def is_following(self, arm: Arm) -> bool:
+        return self._following[arm]
+
+    def missing_poses(self) -> list[tuple[str, str]]:
+        """(arm, side) of every pose not yet seen."""
+        return [(arm, side) for arm in ARMS for side in SIDES if (arm, side) not in self._pose]
 
     def clutch_pressed(self, pressed: bool) -> None:
         self.clutch = pressed

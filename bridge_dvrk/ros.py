@@ -43,15 +43,22 @@ BOOL = "std_msgs/msg/Bool"
 FLOAT64 = "std_msgs/msg/Float64"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 
-Role = Literal["pose", "twist", "gripper", "clutch", "following", "scale", "set_scale"]
+Role = Literal["pose", "twist", "gripper", "clutch", "following", "scale", "console_scale", "set_scale"]
 SideName = Literal["leader", "follower"]
+# event topics: published on change only, by TRANSIENT_LOCAL (latched) publishers, so a
+# subscriber that starts later must ask the publisher's cache for the current state
+LATCHED: frozenset[str] = frozenset({"clutch", "following", "scale", "console_scale"})
+# stream topics carry a header stamp; dVRK 2.4 sets it to zero when the data is invalid
+STAMPED: frozenset[str] = frozenset({"pose", "twist", "gripper"})
 
 ADMIN_SPACE = "@ros2_lv"
 # rmw_zenoh on Humble has no type hashes and puts this in their place
 HUMBLE_TYPE_HASH = "TypeHashNotSupported"
+RIHS01_PREFIX = "RIHS01_"
 GID_SIZE = 16
 ATTACHMENT_SIZE = 8 + 8 + 1 + GID_SIZE
 _STORES = {"humble": Stores.ROS2_HUMBLE, "jazzy": Stores.ROS2_JAZZY}
+Distro = Literal["humble", "jazzy"]
 
 
 @dataclass(frozen=True)
@@ -64,11 +71,15 @@ class Topic:
     arm: Arm | None = None
     side: SideName | None = None
 
+    @property
+    def latched(self) -> bool:
+        return self.role in LATCHED
+
 
 @dataclass(frozen=True)
 class DvrkTopics:
     inputs: tuple[Topic, ...]
-    set_scale: tuple[Topic, ...]
+    set_scale: tuple[Topic, ...]  # arm None: the console's, for both arms
 
     @classmethod
     def from_settings(cls, d: DvrkSettings) -> DvrkTopics:
@@ -76,20 +87,39 @@ class DvrkTopics:
         inputs: list[Topic] = []
         for arm, (mtm, psm) in pairs.items():
             for side, name in (("leader", mtm), ("follower", psm)):
-                inputs.append(Topic(d.measured_cp.format(arm=name), POSE, "pose", arm, side))
-                inputs.append(Topic(d.measured_cv.format(arm=name), TWIST, "twist", arm, side))
-            inputs.append(Topic(d.gripper_topic.format(arm=mtm), JOINT_STATE, "gripper", arm, "leader"))
-            inputs.append(Topic(d.following_topic.format(mtm=mtm, psm=psm), BOOL, "following", arm))
-        inputs.append(Topic(d.clutch_topic, JOY, "clutch"))
-        inputs.append(Topic(d.scale_topic, FLOAT64, "scale"))
-        if d.per_pair_set_scale:
+                inputs.append(Topic(d.topic("measured_cp", arm=name), POSE, "pose", arm, side))
+                inputs.append(Topic(d.topic("measured_cv", arm=name), TWIST, "twist", arm, side))
+            inputs.append(Topic(d.topic("gripper_topic", arm=mtm), JOINT_STATE, "gripper", arm, "leader"))
+            inputs.append(Topic(d.topic("following_topic", mtm=mtm, psm=psm), BOOL, "following", arm))
+            inputs.append(Topic(d.topic("pair_scale_topic", mtm=mtm, psm=psm), FLOAT64, "scale", arm))
+        inputs.append(Topic(d.topic("clutch_topic"), JOY, "clutch"))
+        inputs.append(Topic(d.topic("scale_topic"), FLOAT64, "console_scale"))
+        if d.set_scale_target == "teleop":
             outputs = tuple(
-                Topic(d.pair_set_scale_topic.format(mtm=mtm, psm=psm), FLOAT64, "set_scale", arm)
+                Topic(d.topic("pair_set_scale_topic", mtm=mtm, psm=psm), FLOAT64, "set_scale", arm)
                 for arm, (mtm, psm) in pairs.items()
             )
         else:
-            outputs = (Topic(d.set_scale_topic, FLOAT64, "set_scale"),)
+            outputs = (Topic(d.topic("set_scale_topic"), FLOAT64, "set_scale"),)
         return cls(tuple(inputs), outputs)
+
+
+def distro_of_hash(type_hash: str) -> Distro | None:
+    """rmw_zenoh's type hash chunk says the robot's distro: Humble has none."""
+    if type_hash == HUMBLE_TYPE_HASH:
+        return "humble"
+    if type_hash.startswith(RIHS01_PREFIX):
+        return "jazzy"  # Jazzy and later: the message definitions SIMS reads agree
+    return None
+
+
+def distro_of_token(key: str, domain_id: int) -> Distro | None:
+    """The distro of a robot's publisher or subscription token (``@ros2_lv/{domain}/...``,
+    13 chunks, the hash 12th), or None for a node token or another domain's."""
+    parts = key.split("/")
+    if len(parts) != 13 or parts[0] != ADMIN_SPACE or parts[1] != str(domain_id) or parts[5] not in ("MP", "MS"):
+        return None
+    return distro_of_hash(parts[11])
 
 
 def dds_type_name(ros_type: str) -> str:
@@ -106,7 +136,7 @@ def mangle(name: str) -> str:
 class Cdr:
     """CDR for the dVRK's ROS distro, through rosbags' typestore."""
 
-    def __init__(self, distro: Literal["humble", "jazzy"]) -> None:
+    def __init__(self, distro: Distro) -> None:
         self.distro = distro
         self._store = get_typestore(_STORES[distro])
 
@@ -133,6 +163,16 @@ class Cdr:
 
 
 # -- reading the decoded messages ------------------------------------------------------
+
+
+def header_stamp_ns(msg: object) -> int:
+    """A stamped message's header stamp in ns; dVRK 2.4 publishes invalid data (an arm
+    off, faulted or not homed) with a zero stamp: that sample is ``invalid``."""
+    stamp = msg.header.stamp  # type: ignore[attr-defined]
+    ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    if ns == 0:
+        raise DecodeError("invalid", "header stamp is zero: the dVRK marks the data invalid")
+    return ns
 
 
 def _finite(values: tuple[float, ...], what: str) -> None:
@@ -187,7 +227,7 @@ def value(msg: object) -> float:
 
 
 READERS = {"pose": pose, "twist": linear_velocity, "gripper": gripper_angle, "clutch": clutch_pressed,
-           "following": flag, "scale": value}
+           "following": flag, "scale": value, "console_scale": value}
 
 
 # -- key schemes ----------------------------------------------------------------------------
@@ -203,10 +243,14 @@ def publisher_gid(zid: str, topic: Topic) -> bytes:
     return hashlib.blake2b(f"{zid}{topic.name}".encode(), digest_size=GID_SIZE).digest()
 
 
-def qos_keyexpr(depth: int = 10) -> str:
+TRANSIENT_LOCAL = 1  # rmw_qos_durability_policy_e: 0 system default, 1 transient local, 2 volatile
+
+
+def qos_keyexpr(depth: int = 10, transient_local: bool = False) -> str:
     """rmw_zenoh's compact QoS (qos_to_keyexpr): fields equal to its defaults (reliable,
     volatile, keep-last 42, infinite deadline/lifespan/lease, automatic) are left empty."""
-    return f"::,{'' if depth == 42 else depth}:,:,:,,"
+    durability = str(TRANSIENT_LOCAL) if transient_local else ""
+    return f":{durability}:,{'' if depth == 42 else depth}:,:,:,,"
 
 
 class RmwZenoh:
@@ -229,11 +273,15 @@ class RmwZenoh:
         return f"{self.domain_id}/{_strip(topic.name)}/*/*"
 
     def check(self, topic: Topic, key: str) -> None:
-        """The type chunk of a received key must be the topic's type."""
+        """The type chunk of a received key must be the topic's type, its hash chunk the
+        hash of this distro's definition (another distro's or revision's bytes differ)."""
         prefix = f"{self.domain_id}/{_strip(topic.name)}/"
-        got = key[len(prefix):].split("/")[0] if key.startswith(prefix) else key
+        got, _, hash_ = (key[len(prefix):] if key.startswith(prefix) else key).partition("/")
         if got != dds_type_name(topic.type):
             raise DecodeError("type", f"{topic.name}: got {got}, expected {dds_type_name(topic.type)}")
+        if hash_ != self.cdr.type_hash(topic.type):
+            raise DecodeError("type_hash", f"{topic.name}: type hash {hash_}, expected {self.cdr.type_hash(topic.type)} "
+                                           f"({self.cdr.distro})")
 
     def node_token(self, zid: str, node_id: int = 0) -> str:
         return f"{ADMIN_SPACE}/{self.domain_id}/{zid}/{node_id}/{node_id}/NN/%/%/{self.node_name}"
@@ -241,7 +289,8 @@ class RmwZenoh:
     def entity_token(self, zid: str, entity_id: int, kind: Literal["MS", "MP"], topic: Topic, node_id: int = 0) -> str:
         return (
             f"{ADMIN_SPACE}/{self.domain_id}/{zid}/{node_id}/{entity_id}/{kind}/%/%/{self.node_name}/"
-            f"{mangle(topic.name)}/{dds_type_name(topic.type)}/{self.cdr.type_hash(topic.type)}/{qos_keyexpr()}"
+            f"{mangle(topic.name)}/{dds_type_name(topic.type)}/{self.cdr.type_hash(topic.type)}/"
+            f"{qos_keyexpr(1 if topic.latched else 10, transient_local=topic.latched)}"
         )
 
     def tokens(self, zid: str, topics: DvrkTopics) -> list[str]:
@@ -314,6 +363,9 @@ class DvrkReader:
         self.cdr = cdr
         self.scheme = scheme
 
-    def read(self, topic: Topic, key: str, payload: bytes) -> object:
+    def read(self, topic: Topic, key: str, payload: bytes) -> tuple[object, int | None]:
+        """The value and, for a stream topic, its header stamp (ns; never zero)."""
         self.scheme.check(topic, key)
-        return READERS[topic.role](self.cdr.decode(payload, topic.type))
+        msg = self.cdr.decode(payload, topic.type)
+        stamp = header_stamp_ns(msg) if topic.role in STAMPED else None
+        return READERS[topic.role](msg), stamp

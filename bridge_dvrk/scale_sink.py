@@ -5,12 +5,14 @@ one still re-anchors, so :class:`ScaleSink` sends as few as will do. Once a tick
 :meth:`ScaleSink.step` decides, in this order:
 
 1. hold while the arbiter's scale is stale (the robot keeps its last, bounded scale);
-2. hold while the clutch is pressed (the surgeon is repositioning; send on release);
-3. hold a non-finite MSF (never reaches the robot);
-4. clamp to [msf_min, msf_max];
-5. hold when within ``deadband`` of the last value sent, except that a bound is always
+2. hold while the teleop is not following, or its following state is not yet known
+   (nothing to scale; the current MSF goes out as soon as it follows);
+3. hold while the clutch is pressed (the surgeon is repositioning; send on release);
+4. hold a non-finite MSF (never reaches the robot);
+5. clamp to [msf_min, msf_max];
+6. hold when within ``deadband`` of the last value sent, except that a bound is always
    reached exactly (a fail-safe ramp to msf_min ends at msf_min, not a deadband above);
-6. hold when the last send was less than ``1 / max_rate_hz`` ago.
+7. hold when the last send was less than ``1 / max_rate_hz`` ago.
 
 It returns what it actually sent, after clamping. :meth:`ScaleSink.mismatch` compares
 the console's last reported scale (:meth:`ScaleSink.readback`) with the last value
@@ -23,7 +25,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-Reason = Literal["sent", "stale", "clutch", "nonfinite", "deadband", "rate"]
+Reason = Literal["sent", "stale", "following", "clutch", "nonfinite", "deadband", "rate"]
 
 
 @dataclass(frozen=True)
@@ -57,9 +59,11 @@ class ScaleSink:
         self.readback_value: float | None = None
         self.readback_s: float | None = None
 
-    def step(self, msf: float, now_s: float, clutch: bool, stale: bool) -> Decision:
+    def step(self, msf: float, now_s: float, clutch: bool, stale: bool, following: bool = True) -> Decision:
         if stale:
             return Decision(None, "stale")
+        if not following:
+            return Decision(None, "following")
         if clutch:
             return Decision(None, "clutch")
         if not math.isfinite(msf):
@@ -76,7 +80,7 @@ class ScaleSink:
         return Decision(target, "sent")
 
     def readback(self, scale: float, now_s: float) -> None:
-        """The console's reported scale (``/console/teleop/scale``)."""
+        """The teleop's reported scale (``/{MTM}_{PSM}/scale``: what it applied)."""
         self.readback_value, self.readback_s = scale, now_s
 
     def mismatch(self, now_s: float) -> bool | None:

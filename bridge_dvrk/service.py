@@ -10,9 +10,11 @@ docs/dvrk.md). Frames are published on an absolute schedule, so the rate does no
 from __future__ import annotations
 
 import contextlib
+import logging
 import queue
 import time
-from collections.abc import Callable, Iterator
+from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -25,13 +27,16 @@ from sims.codec import encode
 from sims.config import Settings
 from sims.errors import ConfigError, DecodeError
 from sims.messages import KinematicsFrame, Scale
-from sims.runtime import Composition, Node, install_signal_handlers, instance_name
+from sims.runtime import Composition, Node, Percentiles, install_signal_handlers, instance_name
 from sims.streams import new_source_id, with_source
 
 if TYPE_CHECKING:  # the ROS side (rosbags, scipy) loads only for the ROS sources
     from bridge_dvrk.assembler import FrameAssembler
+    from bridge_dvrk.robot import RobotLink
     from bridge_dvrk.ros import DvrkReader, Topic
     from bridge_dvrk.scale_sink import ScaleSink
+
+log = logging.getLogger("sims.bridge")
 
 REPLAY_LEAD_NS = 200_000_000  # after the first subscriber appears: let the others find us too
 SOURCES = ("sim", "replay", "rmw_zenoh", "ros2dds")
@@ -43,13 +48,20 @@ class ScaleInput:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self.msf = settings.msf_start
+        self.msf = self.msf_left = self.msf_right = settings.msf_start
         self.seen_ns: int | None = None
 
     def on_scale(self, scale: Scale) -> None:
         s = self.settings
-        self.msf = min(max(scale.msf, s.msf_min), s.msf_max)
+        bound = lambda v: min(max(v, s.msf_min), s.msf_max)  # noqa: E731
+        self.msf, self.msf_left, self.msf_right = bound(scale.msf), bound(scale.msf_left), bound(scale.msf_right)
         self.seen_ns = time.time_ns()
+
+    def for_arm(self, arm: str | None, rule: str) -> float:
+        """The MSF for one teleop: the paper's larger of the two (``max``), or its own."""
+        if arm is None or rule == "max":
+            return self.msf
+        return self.msf_left if arm == "left" else self.msf_right
 
     def stale(self, now_ns: int) -> bool:
         return self.seen_ns is None or now_ns - self.seen_ns > self.settings.stale_timeout_s * 1e9
@@ -122,72 +134,97 @@ def main(
 # -- a real dVRK over ROS 2 ---------------------------------------------------------------
 
 Inbox = queue.Queue  # (topic, key, payload, arrival in monotonic s)
+STILL_WAITING_S = 10.0  # a state the bridge has waited in this long is a warning, not a note
 
 
-def _to_inbox(inbox: Inbox, topic: Topic, node: Node) -> Callable[[zenoh.Sample], None]:
-    # runs on Zenoh's thread: only hand the bytes on; they are decoded on the bridge's own
-    def on_sample(sample: zenoh.Sample) -> None:
+class RosInputs:
+    """Decoded robot samples into the assembler and the sinks, counted per topic."""
+
+    def __init__(self, settings: Settings, link: RobotLink, assembler: FrameAssembler,
+                 sinks: dict[str | None, ScaleSink], node: Node) -> None:
+        self.d = settings.dvrk
+        self.link = link
+        self.assembler = assembler
+        self.sinks = sinks
+        self.node = node
+        self.stamp_lag_ms = Percentiles(512)
+        self._reader: DvrkReader | None = None
+
+    def take(self, item: tuple) -> None:
+        topic, key, payload, arrived = item
+        node, state = self.node, self.link.state
+        node.received += 1
+        state.received[topic.name] += 1
         try:
-            inbox.put_nowait((topic, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
-        except queue.Full:
-            node.drop("queue_full")
+            if self._reader is None or self._reader.cdr is not self.link.cdr:
+                from bridge_dvrk.ros import DvrkReader
 
-    return on_sample
-
-
-def _take(item: tuple, reader: DvrkReader, assembler: FrameAssembler, sink: ScaleSink, node: Node) -> None:
-    topic, key, payload, arrived = item
-    node.received += 1
-    try:
-        value = reader.read(topic, key, payload)
-    except DecodeError as exc:
-        node.drop(exc.reason)
-        return
-    if topic.role == "pose":
-        assembler.pose(topic.arm, topic.side, *value, arrived)
-    elif topic.role == "twist":
-        assembler.velocity(topic.arm, topic.side, value, arrived)
-    elif topic.role == "gripper":
-        assembler.gripper(topic.arm, value, arrived)
-    elif topic.role == "following":
-        assembler.following(topic.arm, value)
-    elif topic.role == "clutch":
-        assembler.clutch_pressed(value)
-    elif topic.role == "scale":
-        sink.readback(value, arrived)
-        node.extra["scale_readback"] = value
+                self._reader = DvrkReader(self.link.cdr, self.link.scheme)
+            value, stamp_ns = self._reader.read(topic, key, payload)
+            if stamp_ns is not None:
+                lag_s = time.time_ns() * 1e-9 - stamp_ns * 1e-9
+                self.stamp_lag_ms.add(lag_s * 1e3)
+                if self.d.max_stamp_age_s is not None and lag_s > self.d.max_stamp_age_s:
+                    raise DecodeError("old_stamp", f"{topic.name}: stamped {lag_s:.3f} s ago")
+        except DecodeError as exc:
+            node.drop(exc.reason)
+            state.dropped.setdefault(topic.name, Counter())[exc.reason] += 1
+            return
+        a = self.assembler
+        if topic.role == "pose":
+            a.pose(topic.arm, topic.side, *value, arrived)
+        elif topic.role == "twist":
+            a.velocity(topic.arm, topic.side, value, arrived)
+        elif topic.role == "gripper":
+            a.gripper(topic.arm, value, arrived)
+        elif topic.role == "following":
+            a.following(topic.arm, value)
+        elif topic.role == "clutch":
+            a.clutch_pressed(value)
+        elif topic.role == "scale":
+            # a teleop's applied scale: its own sink's read-back (with the console's
+            # set_scale, both teleops' scales are that one sink's)
+            sink = self.sinks.get(topic.arm) or self.sinks.get(None)
+            if sink is not None:
+                sink.readback(value, arrived)
+            node.extra[f"scale_readback_{topic.arm}"] = value
+        elif topic.role == "console_scale":
+            node.extra["console_scale"] = value  # the console's echo of a request, not what was applied
 
 
 def _ros_main(settings: Settings, source: str, duration_s: float | None, composition: Composition | None = None) -> None:
     from bridge_dvrk.assembler import FrameAssembler
-    from bridge_dvrk.ros import Cdr, DvrkReader, DvrkTopics, publisher_gid, scheme_for
+    from bridge_dvrk.robot import RobotLink, diagnose
+    from bridge_dvrk.ros import DvrkTopics
     from bridge_dvrk.scale_sink import ScaleSink
 
     d = settings.dvrk
-    cdr = Cdr(d.ros_distro)
-    scheme = scheme_for(source, d, cdr)
     topics = DvrkTopics.from_settings(d)
-    reader = DvrkReader(cdr, scheme)
     assembler = FrameAssembler(d.input_timeout_s)
-    sink = ScaleSink(settings.msf_min, settings.msf_max, d.deadband, d.set_scale_rate_hz,
-                     d.scale_tolerance, d.readback_settle_s)
+    sinks = {t.arm: ScaleSink(settings.msf_min, settings.msf_max, d.deadband, d.set_scale_rate_hz,
+                              d.scale_tolerance, d.readback_settle_s) for t in topics.set_scale}
+    pairs = {"left": f"{d.left_mtm}_{d.left_psm}", "right": f"{d.right_mtm}_{d.right_psm}"}
     scale = ScaleInput(settings)
     inbox: Inbox = queue.Queue(maxsize=settings.queue_size)
     with Node(settings, "bridge", instance_name(source), composition) as node, contextlib.ExitStack() as held:
-        assert node.session is not None
-        zid = str(node.session.info.zid())
+
+        def to_inbox(topic: Topic, key: str, payload: bytes) -> None:  # Zenoh's thread
+            try:
+                inbox.put_nowait((topic, key, payload, time.monotonic()))
+            except queue.Full:
+                node.drop("queue_full")
+
+        link = held.enter_context(RobotLink(d, source, topics, to_inbox))
+        inputs = RosInputs(settings, link, assembler, sinks, node)
         node.subscribe(keys.msf(node.ns), Scale, scale.on_scale)
-        for topic in topics.inputs:
-            sub = node.session.declare_subscriber(scheme.subscribe_key(topic), _to_inbox(inbox, topic, node))
-            held.callback(sub.undeclare)
-        for token in scheme.tokens(zid, topics):  # rmw_zenoh: the dVRK publishes only to subscribers
-            held.callback(node.session.liveliness().declare_token(token).undeclare)
-        outs = [(node.publisher(scheme.data_key(t)), publisher_gid(zid, t)) for t in topics.set_scale]
         frames = node.publisher(keys.kinematics(node.ns))
         source_id = node.extra["source"] = new_source_id(source)
-        held_by = dict.fromkeys(("stale", "clutch", "nonfinite", "deadband", "rate"), 0)
+        held_by: Counter[str] = Counter()
         seq = sent = stale_frames = mismatches = 0
-        mismatch: bool | None = None
+        mismatch: dict[str | None, bool | None] = dict.fromkeys(sinks)
+        waiting: list[str] = []
+        waiting_since = time.monotonic()
+        warned = False
 
         install_signal_handlers(node.stop)
         period_ns, start, tick = round(1e9 / settings.rate_hz), time.time_ns(), 0
@@ -195,9 +232,10 @@ def _ros_main(settings: Settings, source: str, duration_s: float | None, composi
         while not node.stop.is_set() and (deadline is None or time.monotonic() <= deadline):
             tick += 1
             node.serve_until(start + tick * period_ns)  # meanwhile: the arbiter's MSF, stats
+            link.poll()
             with contextlib.suppress(queue.Empty):
                 while True:
-                    _take(inbox.get_nowait(), reader, assembler, sink, node)
+                    inputs.take(inbox.get_nowait())
             now_s, now_ns = time.monotonic(), time.time_ns()
             frame = assembler.frame(seq, now_ns, now_s)
             if frame is not None:
@@ -205,22 +243,42 @@ def _ros_main(settings: Settings, source: str, duration_s: float | None, composi
                 node.published += 1
                 seq += 1
                 stale_frames += frame.stale
-            decision = sink.step(scale.msf, now_s, clutch=assembler.clutch, stale=scale.stale(now_ns))
-            if decision.sent is None:
-                held_by[decision.reason] += 1
-            else:
+            msf_stale = scale.stale(now_ns)
+            for topic, publisher, gid in link.outputs:
+                arm = topic.arm
+                following = (assembler.is_following(arm) if arm is not None
+                             else any(assembler.is_following(a) for a in pairs))
+                decision = sinks[arm].step(scale.for_arm(arm, d.scale_rule), now_s, clutch=assembler.clutch,
+                                           stale=msf_stale, following=following)
+                if decision.sent is None:
+                    held_by[decision.reason] += 1
+                    continue
                 sent += 1
-                payload = cdr.float64(decision.sent)
-                for publisher, gid in outs:
-                    publisher.put(payload, attachment=scheme.attachment(sent, time.time_ns(), gid))
-            now_mismatch = sink.mismatch(now_s)
-            mismatches += bool(now_mismatch) and not mismatch
-            mismatch = now_mismatch
+                link.put(topic, publisher, gid, link.cdr.float64(decision.sent), sent)
+                node.extra[f"set_scale_{arm or 'console'}"] = decision.sent
+            for arm, sink in sinks.items():
+                now_mismatch = sink.mismatch(now_s)
+                mismatches += bool(now_mismatch) and not mismatch[arm]
+                mismatch[arm] = now_mismatch
+            link.state.not_following = tuple(p for arm, p in pairs.items() if not assembler.is_following(arm))
+            link.state.msf_stale = msf_stale
+            now_waiting = diagnose(link.state)
+            if now_waiting != waiting:
+                waiting, waiting_since, warned = now_waiting, now_s, False
+                log.info("bridge: %s", "; ".join(waiting) if waiting else "all inputs arriving")
+            elif waiting and not warned and now_s - waiting_since > STILL_WAITING_S:
+                warned = True
+                log.warning("bridge: still waiting after %.0f s: %s", STILL_WAITING_S, "; ".join(waiting))
+            known = [m for m in mismatch.values() if m is not None]
             node.extra.update(
-                seq=seq, msf=scale.msf, msf_stale=int(scale.stale(now_ns)), clutch=int(assembler.clutch),
+                seq=seq, msf=scale.msf, msf_stale=int(msf_stale), clutch=int(assembler.clutch),
+                following_left=int(assembler.is_following("left")), following_right=int(assembler.is_following("right")),
                 waiting_for_poses=int(not assembler.ready), stale_frames=stale_frames,
-                set_scale_sent=sent, set_scale=sink.last_sent, scale_mismatches=mismatches,
-                scale_mismatch=None if mismatch is None else int(mismatch),
+                set_scale_sent=sent, scale_mismatches=mismatches,
+                scale_mismatch=int(any(known)) if known else None,
+                robot_linked=int(link.state.linked), robot_nodes=link.state.robot_nodes,
+                ros_distro=link.state.distro, stamp_lag_ms_p50=inputs.stamp_lag_ms.p(0.5),
+                waiting="; ".join(waiting),
                 **{f"held_{reason}": n for reason, n in held_by.items()},
             )
         node.extra["finished"] = 1

@@ -51,6 +51,8 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
                       ("secure", "secure")):
         if getattr(args, name, None) is not None:
             nested.setdefault("zenoh", {})[key] = getattr(args, name)
+    if getattr(args, "robot", None) is not None:
+        nested.setdefault("dvrk", {})["endpoint"] = args.robot
     for text in args.assign:
         key, value = parse_assignment(text)
         group, dot, field = key.partition(".")
@@ -91,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "bridge":
             sp.add_argument("--source", default="sim", choices=("sim", "replay", "rmw_zenoh", "ros2dds"))
             sp.add_argument("--input", type=Path, help="recording for --source replay (JIGSAWS .txt, .kin or .mcap)")
+            sp.add_argument("--robot", metavar="ENDPOINT", help="the robot PC's Zenoh router for rmw_zenoh/ros2dds "
+                            "(dvrk.endpoint; default tcp/127.0.0.1:7447)")
         sp.add_argument("--duration", type=float, help="stop after this many seconds")
         _common(sp)
 
@@ -103,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--source", default="sim", choices=("sim", "replay", "rmw_zenoh", "ros2dds", "none"),
                    help="the bridge's source (default sim; none: no bridge, kinematics come from elsewhere)")
     p.add_argument("--input", type=Path, help="recording for --source replay")
+    p.add_argument("--robot", metavar="ENDPOINT", help="the robot PC's Zenoh router for rmw_zenoh/ros2dds "
+                   "(dvrk.endpoint; default tcp/127.0.0.1:7447)")
     p.add_argument("--in-process", action="store_true",
                    help="every service in this one process, still over Zenoh (as ROS 2 composable nodes)")
     _common(p)

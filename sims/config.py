@@ -8,6 +8,7 @@ command-line flags. Every invalid value is a :class:`ConfigError` naming the set
 from __future__ import annotations
 
 import json
+import os
 import re
 import string
 from pathlib import Path
@@ -105,27 +106,38 @@ _TOPIC_PLACEHOLDERS = {
     "gripper_topic": {"arm"},
     "following_topic": {"mtm", "psm"},
     "pair_set_scale_topic": {"mtm", "psm"},
-    "clutch_topic": set(),
-    "set_scale_topic": set(),
-    "scale_topic": set(),
+    "pair_scale_topic": {"mtm", "psm"},
+    "clutch_topic": {"console"},
+    "set_scale_topic": {"console"},
+    "scale_topic": {"console"},
 }
+ROBOT_ENDPOINT = "tcp/127.0.0.1:7447"  # rmw_zenohd (or zenoh-bridge-ros2dds) on the same PC
 
 
 class DvrkSettings(BaseModel):
     """How the bridge reaches a real dVRK over ROS 2 (sources rmw_zenoh and ros2dds);
-    see docs/dvrk.md. Topic templates fill in ``{arm}`` (MTML, PSM2, ...) or
-    ``{mtm}``/``{psm}`` (the teleop pair)."""
+    see docs/dvrk.md. The robot side is a Zenoh session of its own, apart from the SIMS
+    bus: a client of the robot PC's router by default. Topic templates fill in ``{arm}``
+    (MTML, PSM2, ...), ``{mtm}``/``{psm}`` (the teleop pair) or ``{console}``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", validate_default=True)
 
+    endpoint: str = Field(default=ROBOT_ENDPOINT, description="the robot PC's Zenoh router (--robot)")
+    zenoh_mode: Literal["client", "peer"] = Field(
+        default="client",
+        description="the robot session's mode: rmw_zenohd forwards nothing between peers of other hosts",
+    )
+    zenoh_config: Path | None = Field(default=None, description="a zenoh JSON5 config for the robot session (TLS, ...)")
     left_mtm: str = Field(default="MTML", description="hand controller of the left arm")
     left_psm: str = Field(default="PSM2", description="tool of the left arm")
     right_mtm: str = Field(default="MTMR", description="hand controller of the right arm")
     right_psm: str = Field(default="PSM1", description="tool of the right arm")
-    ros_distro: Literal["humble", "jazzy"] = Field(
-        default="jazzy", description="the dVRK's ROS 2: message definitions and type hashes"
+    console: str = Field(default="console", description="the console's name (dVRK 2.4: from system.json)")
+    ros_distro: Literal["auto", "humble", "jazzy"] = Field(
+        default="auto", description="the dVRK's ROS 2 (message definitions, type hashes); auto: from its keys"
     )
-    domain_id: int = Field(default=0, ge=0, le=232, description="ROS_DOMAIN_ID of the dVRK (rmw_zenoh)")
+    domain_id: int = Field(default=-1, ge=-1, le=232,
+                           description="ROS_DOMAIN_ID of the dVRK (rmw_zenoh); default: $ROS_DOMAIN_ID, else 0")
     ros2dds_namespace: str | None = Field(
         default=None, description="the 'namespace' of zenoh-bridge-ros2dds, e.g. /dvrk1; default none"
     )
@@ -133,26 +145,54 @@ class DvrkSettings(BaseModel):
     measured_cp: str = "/{arm}/measured_cp"
     measured_cv: str = "/{arm}/measured_cv"
     gripper_topic: str = Field(default="/{arm}/gripper/measured_js", description="the MTM's gripper (JointState)")
-    clutch_topic: str = "/console/clutch"
+    clutch_topic: str = "/{console}/clutch"
     following_topic: str = "/{mtm}_{psm}/following"
-    set_scale_topic: str = "/console/teleop/set_scale"
-    scale_topic: str = Field(default="/console/teleop/scale", description="read-back of the applied scale")
-    per_pair_set_scale: bool = Field(
-        default=False, description="send the MSF to each pair's set_scale instead of the console's"
+    set_scale_target: Literal["teleop", "console"] = Field(
+        default="teleop",
+        description="teleop: each PSM teleop's own set_scale; console: the console's (also rescales the camera teleop)",
+    )
+    scale_rule: Literal["max", "per_arm"] = Field(
+        default="max", description="max: both arms get the larger MSF (the paper); per_arm: each its own"
     )
     pair_set_scale_topic: str = "/{mtm}_{psm}/set_scale"
+    pair_scale_topic: str = Field(default="/{mtm}_{psm}/scale", description="a teleop's applied scale")
+    set_scale_topic: str = "/{console}/teleop/set_scale"
+    scale_topic: str = Field(default="/{console}/teleop/scale", description="the console's echo of a request")
     deadband: float = Field(default=0.005, ge=0, description="send set_scale only when it moves by more")
     set_scale_rate_hz: float = Field(default=10.0, gt=0, le=1000, description="most set_scale updates a second")
     input_timeout_s: float = Field(default=0.2, gt=0, description="a pose older than this makes the frame stale")
+    max_stamp_age_s: float | None = Field(
+        default=None, gt=0,
+        description="drop a sample whose header stamp is older than this (needs the two PCs' clocks synchronised)",
+    )
     scale_tolerance: float = Field(default=1e-6, ge=0, description="read-back differing by more is a mismatch")
     readback_settle_s: float = Field(default=0.5, gt=0, description="time the console has to apply a set_scale")
 
-    @field_validator("left_mtm", "left_psm", "right_mtm", "right_psm", "node_name")
+    @field_validator("left_mtm", "left_psm", "right_mtm", "right_psm", "node_name", "console")
     @classmethod
     def _ros_chunk(cls, v: str) -> str:
         if not _ROS_CHUNK.match(v):
             raise ValueError("must be a ROS name: a letter, then letters, digits or '_'")
         return v
+
+    @field_validator("endpoint")
+    @classmethod
+    def _endpoint(cls, v: str) -> str:
+        if not re.match(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+", v):
+            raise ValueError("must be a Zenoh endpoint such as tcp/192.168.10.2:7447")
+        return v
+
+    @field_validator("domain_id")
+    @classmethod
+    def _domain(cls, v: int) -> int:
+        if v != -1:
+            return v
+        env = os.environ.get("ROS_DOMAIN_ID", "").strip()
+        if not env:
+            return 0
+        if not env.isdigit() or int(env) > 232:
+            raise ValueError(f"ROS_DOMAIN_ID={env!r} in the environment is not a domain id (0..232)")
+        return int(env)
 
     @field_validator("ros2dds_namespace")
     @classmethod
@@ -181,7 +221,14 @@ class DvrkSettings(BaseModel):
     def _distinct(self) -> "DvrkSettings":
         if self.left_mtm == self.right_mtm or self.left_psm == self.right_psm:
             raise ValueError("the left and right arms need different MTMs and PSMs")
+        if self.scale_rule == "per_arm" and self.set_scale_target == "console":
+            raise ValueError("dvrk.scale_rule 'per_arm' needs dvrk.set_scale_target 'teleop' "
+                             "(the console's set_scale sets every teleop alike)")
         return self
+
+    def topic(self, name: str, **fill: str) -> str:
+        """A topic template filled in (the console's name is always known)."""
+        return getattr(self, name).format(console=self.console, **fill)
 
 
 class Settings(BaseSettings):

@@ -1,0 +1,293 @@
+"""The bridge's robot side: a Zenoh session of its own to the robot PC, apart from the
+SIMS bus.
+
+How a robot PC running ROS 2 with rmw_zenoh is set up (rmw_zenoh's shipped configs,
+see docs/dvrk.md): its router, rmw_zenohd, listens on ``tcp/[::]:7447`` and does not
+forward between peers (``peers_failover_brokering: false``); every ROS node is a peer
+that connects to it and listens on localhost only. A Zenoh *peer* on another PC
+therefore never reaches the robot's nodes, and a *client* of the router does. So the
+robot session is a client of ``dvrk.endpoint`` by default (``dvrk.zenoh_mode``,
+``dvrk.zenoh_config`` for TLS or anything else).
+
+:class:`RobotLink` opens that session in the background, retrying until the router
+answers, so the bridge starts in any order with rmw_zenohd and says what it waits for.
+Then, on the bridge's own thread (:meth:`RobotLink.poll`), it learns the robot's ROS
+distro from the robot's graph tokens (``TypeHashNotSupported`` = Humble, ``RIHS01_...``
+= Jazzy and later), declares the subscriptions, graph tokens and set_scale publishers.
+Latched topics (clutch, following, scales: TRANSIENT_LOCAL publishers, sent on change
+only) are read with zenoh-ext's AdvancedSubscriber with history and late-publisher
+detection, as rmw_zenoh's own TRANSIENT_LOCAL subscriptions do, so their state is
+known at start-up. Samples go to ``on_sample(topic, key, payload)`` on Zenoh's thread.
+
+:func:`diagnose` is pure: what the link knows in, what a user can act on out.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+import zenoh.ext
+
+from bridge_dvrk.ros import (
+    ADMIN_SPACE,
+    Cdr,
+    Distro,
+    DvrkTopics,
+    Scheme,
+    Topic,
+    distro_of_token,
+    publisher_gid,
+    scheme_for,
+)
+from sims.config import DvrkSettings
+from sims.errors import ConfigError
+
+log = logging.getLogger("sims.bridge")
+
+CONNECT_ATTEMPT_MS = 1000  # one try at the router; the link tries again at once
+RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}
+
+OnSample = Callable[[Topic, str, bytes], None]
+
+
+def robot_zenoh_config(d: DvrkSettings) -> zenoh.Config:
+    """The robot session's config: ``dvrk.zenoh_config`` first, then the mode and the
+    endpoint on top. Multicast scouting stays off unless the file turns it on."""
+    if d.zenoh_config is not None:
+        try:
+            conf = zenoh.Config.from_file(str(d.zenoh_config))
+        except Exception as exc:  # zenoh raises ZError with the parser's message
+            raise ConfigError(f"setting 'dvrk.zenoh_config': cannot load {d.zenoh_config}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    try:
+        conf.insert_json5("mode", json.dumps(d.zenoh_mode))
+        conf.insert_json5("connect/endpoints", json.dumps([d.endpoint]))
+        # a client waits a second for its router, then the link tries again (and says so)
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_ATTEMPT_MS if d.zenoh_mode == "client" else 0))
+        conf.insert_json5("connect/exit_on_failure", "false")
+        conf.insert_json5("connect/retry", json.dumps(RETRY))
+        if d.zenoh_config is None:
+            conf.insert_json5("listen/endpoints", "[]")  # nothing on the robot's side connects to SIMS
+    except Exception as exc:
+        raise ConfigError(f"setting 'dvrk': the robot session's zenoh settings were rejected: {exc}") from None
+    return conf
+
+
+@dataclass
+class LinkState:
+    """What the link knows, for :func:`diagnose` (plain data: testable by hand)."""
+
+    source: str
+    endpoint: str
+    mode: str
+    domain_id: int
+    session_open: bool = False
+    connect_error: str | None = None
+    linked: bool = False  # a router (client) or any peer (peer) is connected now
+    robot_nodes: int = 0  # other sessions' ROS nodes seen in the graph (rmw_zenoh)
+    distro: str | None = None
+    distro_source: str = "setting"  # or "robot" (detected from its keys)
+    declared: bool = False
+    # per input topic: samples received, and of those dropped by reason
+    received: Counter[str] = field(default_factory=Counter)
+    dropped: dict[str, Counter[str]] = field(default_factory=dict)
+    streams: tuple[str, ...] = ()
+    latched: tuple[str, ...] = ()
+    not_following: tuple[str, ...] = ()  # teleop pairs whose following is false or unknown
+    msf_stale: bool = False
+
+
+def diagnose(s: LinkState) -> list[str]:
+    """What the bridge waits for, most basic first; empty when all is well."""
+    where = f"{s.endpoint} ({s.mode})"
+    if not s.session_open:
+        why = f": {s.connect_error}" if s.connect_error else ""
+        return [f"no router reached at {where}{why}"]
+    if not s.linked:
+        return [f"no {'router' if s.mode == 'client' else 'router or peer'} linked at {where}"]
+    out: list[str] = []
+    if s.source == "rmw_zenoh" and s.robot_nodes == 0:
+        out.append(f"no robot node seen on ROS domain {s.domain_id} (is the dVRK running, ROS_DOMAIN_ID right?)")
+    if s.distro is None:
+        out.append("ROS distro unknown: waiting for the robot's graph (or set dvrk.ros_distro)")
+        return out
+    for topic in s.streams:
+        if s.received[topic] == 0:
+            out.append(f"no data on {topic}")
+            continue
+        bad = s.dropped.get(topic, Counter())
+        if bad.get("invalid"):
+            out.append(f"invalid data on {topic} (zero stamps: arm off, faulted or not homed?)")
+        if bad.get("type_hash"):
+            out.append(f"type hash mismatch on {topic} (robot's distro is not {s.distro}?)")
+    for topic in s.latched:
+        if s.received[topic] == 0:
+            out.append(f"no state yet on {topic}")
+    for pair in s.not_following:
+        out.append(f"{pair} not following: no set_scale sent to it")
+    if s.msf_stale:
+        out.append("no fresh MSF from the arbiter")
+    return out
+
+
+class RobotLink:
+    """The robot-side session and everything declared on it. Use as a context manager;
+    call :meth:`poll` from the bridge's thread once a tick."""
+
+    def __init__(self, d: DvrkSettings, source: str, topics: DvrkTopics, on_sample: OnSample) -> None:
+        self.d = d
+        self.source = source
+        self.topics = topics
+        self.on_sample = on_sample
+        self.state = LinkState(source=source, endpoint=d.endpoint, mode=d.zenoh_mode, domain_id=d.domain_id,
+                               streams=tuple(t.name for t in topics.inputs if not t.latched),
+                               latched=tuple(t.name for t in topics.inputs if t.latched))
+        self.configured: Distro | None = None if d.ros_distro == "auto" else d.ros_distro
+        self.cdr: Cdr | None = None
+        self.scheme: Scheme | None = None
+        self.outputs: list[tuple[Topic, zenoh.Publisher, bytes]] = []
+        self.session: zenoh.Session | None = None
+        self._zid = ""
+        self._config = robot_zenoh_config(d)  # a bad config fails before anything starts
+        self._stop = threading.Event()
+        self._opened: zenoh.Session | None = None
+        self._held: list[Any] = []
+        self._graph_lock = threading.Lock()
+        self._nodes: set[str] = set()
+        self._seen_distro: tuple[Distro, str] | None = None  # (distro, the token that said so)
+        self._thread = threading.Thread(target=self._connect, name="robot-link", daemon=True)
+        if source == "ros2dds" or self.configured is not None:
+            # zenoh-bridge-ros2dds' keys carry no type: the CDR of every topic read here is
+            # the same in Humble and Jazzy, and no type hash is sent
+            self._use(self.configured or "jazzy", "setting" if self.configured else "default")
+
+    # lifecycle ----------------------------------------------------------------------------
+    def __enter__(self) -> RobotLink:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=CONNECT_ATTEMPT_MS / 1000 + 2)
+        for thing in reversed(self._held):
+            try:
+                thing.undeclare()
+            except Exception:  # already gone with the session: nothing to release
+                pass
+        for s in (self.session, self._opened):
+            if s is not None:
+                s.close()
+        self.session = self._opened = None
+
+    def _connect(self) -> None:
+        while not self._stop.is_set():
+            try:
+                session = zenoh.open(self._config)
+            except Exception as exc:  # ZError: no router answered; try again
+                self.state.connect_error = str(exc).split(" at ")[0].strip()
+                self._stop.wait(0.2)
+                continue
+            if self._stop.is_set():
+                session.close()
+            else:
+                self._opened = session  # taken up by poll() on the bridge's thread
+            return
+
+    # the bridge's thread --------------------------------------------------------------------
+    def poll(self) -> None:
+        """Take up an opened session, follow the graph, declare once the distro is known."""
+        if self.session is None and self._opened is not None:
+            self.session, self._opened = self._opened, None
+            self.state.session_open, self.state.connect_error = True, None
+            self._zid = str(self.session.info.zid())
+            log.info("robot session %s open (%s to %s)", self._zid, self.d.zenoh_mode, self.d.endpoint)
+            if self.source == "rmw_zenoh":
+                sub = self.session.liveliness().declare_subscriber(
+                    f"{ADMIN_SPACE}/{self.d.domain_id}/**", self._on_token, history=True)
+                self._held.append(sub)
+        if self.session is None:
+            return
+        info = self.session.info
+        self.state.linked = bool(list(info.routers_zid()) or (self.d.zenoh_mode == "peer" and list(info.peers_zid())))
+        with self._graph_lock:
+            self.state.robot_nodes = len(self._nodes)
+            seen = self._seen_distro
+        if seen is not None:
+            distro, token = seen
+            if self.configured is not None and distro != self.configured:
+                raise ConfigError(
+                    f"setting 'dvrk.ros_distro': configured {self.configured!r} but the robot's keys say {distro!r} "
+                    f"(e.g. {token}); set dvrk.ros_distro = \"{distro}\" or \"auto\"")
+            if self.cdr is None:
+                self._use(distro, "robot")
+        if self.cdr is not None and not self.state.declared:
+            self._declare()
+
+    def _use(self, distro: Distro, how: str) -> None:
+        self.cdr = Cdr(distro)
+        self.scheme = scheme_for(self.source, self.d, self.cdr)
+        self.state.distro, self.state.distro_source = distro, how
+        if how == "robot":
+            log.info("the robot runs ROS 2 %s (from its type hashes)", distro)
+
+    def _declare(self) -> None:
+        assert self.session is not None and self.scheme is not None
+        for topic in self.topics.inputs:
+            key, cb = self.scheme.subscribe_key(topic), self._handler(topic)
+            if topic.latched:
+                # the publisher's cache answers with the current state; a publisher that
+                # appears later is queried too (late-publisher detection)
+                sub = zenoh.ext.declare_advanced_subscriber(
+                    self.session, key, cb,
+                    history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+                    subscriber_detection=True)
+            else:
+                sub = self.session.declare_subscriber(key, cb)
+            self._held.append(sub)
+        for token in self.scheme.tokens(self._zid, self.topics):  # rmw_zenoh: dVRK publishes to subscribers only
+            self._held.append(self.session.liveliness().declare_token(token))
+        self.outputs = [(t, self.session.declare_publisher(self.scheme.data_key(t), express=True),
+                         publisher_gid(self._zid, t)) for t in self.topics.set_scale]
+        self._held += [pub for _, pub, _ in self.outputs]
+        self.state.declared = True
+        log.info("subscribed to %d robot topics; set_scale to %s", len(self.topics.inputs),
+                 ", ".join(t.name for t in self.topics.set_scale))
+
+    def _handler(self, topic: Topic) -> Callable[[zenoh.Sample], None]:
+        on_sample = self.on_sample
+
+        def handle(sample: zenoh.Sample) -> None:  # on Zenoh's thread: hand on only
+            on_sample(topic, str(sample.key_expr), sample.payload.to_bytes())
+
+        return handle
+
+    def _on_token(self, sample: zenoh.Sample) -> None:  # Zenoh's thread
+        key = str(sample.key_expr)
+        parts = key.split("/")
+        if len(parts) < 9 or parts[2] == self._zid:
+            return  # malformed, or one of the bridge's own
+        with self._graph_lock:
+            node = "/".join(parts[2:4])
+            if parts[5] == "NN":
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    self._nodes.discard(node)
+                else:
+                    self._nodes.add(node)
+            if self._seen_distro is None and sample.kind == zenoh.SampleKind.PUT:
+                distro = distro_of_token(key, self.d.domain_id)
+                if distro is not None:
+                    self._seen_distro = (distro, key)
+
+    def put(self, topic: Topic, publisher: zenoh.Publisher, gid: bytes, payload: bytes, seq: int) -> None:
+        assert self.scheme is not None
+        publisher.put(payload, attachment=self.scheme.attachment(seq, time.time_ns(), gid))

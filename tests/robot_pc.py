@@ -1,0 +1,358 @@
+"""A dVRK robot PC as it is really set up, for the tests: run as two processes, as on
+the real PC.
+
+``python -m tests.robot_pc router``
+    rmw_zenohd: a Zenoh router with the settings rmw_zenoh ships in
+    DEFAULT_RMW_ZENOH_ROUTER_CONFIG.json5 (Humble 0.1.x, Jazzy 0.2.x, Kilted, Rolling):
+    listens on ``tcp/[::]:7447``, ``peers_failover_brokering: false`` (it forwards
+    nothing between peers), gossip on, multicast off, and exits when it cannot bind
+    (``listen.exit_on_failure: true``).
+
+``python -m tests.robot_pc dvrk [--distro jazzy|humble] [--domain N] [--console NAME]``
+    the dVRK's ROS nodes, each a peer session configured as
+    DEFAULT_RMW_ZENOH_SESSION_CONFIG.json5: connects to ``tcp/localhost:7447``, listens
+    on ``tcp/localhost:0`` only, so nothing off the PC reaches a node directly. Like
+    dVRK 2.4 (cisst-ros 4.0.0): the periodic topics go out at 100 Hz, each only while a
+    subscription to it (same topic, same type) is in the ROS graph; an arm that is
+    invalid (off, faulted, not homed) is still published, with ``header.stamp = 0``.
+    Event topics (clutch, following, the scales) are TRANSIENT_LOCAL, published on
+    change only, through zenoh-ext AdvancedPublishers with a cache and publisher
+    detection, as rmw_zenoh's publisher does for that durability. Every teleop starts
+    with following false. The set_scale subscriptions are on the exact key with the
+    distro's type hash and drop a sample without the rmw_zenoh attachment, as
+    rmw_zenoh's subscription does. A teleop's set_scale sets its scale and publishes
+    ``/{MTM}_{PSM}/scale``; the console's loops over every teleop, the camera (ECM)
+    teleop included, and echoes the request on ``/{console}/teleop/scale``.
+
+The dvrk process takes commands on stdin, one a line, and answers each with one JSON
+line on stdout: ``following PAIR 0|1``, ``clutch 0|1``, ``invalid ARM 0|1``,
+``state`` (what it received: set_scales by topic, subscribers seen, scales).
+
+Written from the upstream facts in the project's notes (rmw_zenoh's configs and
+sources, sawIntuitiveResearchKit 2.4.0, cisst-ros 4.0.0), not from the bridge's code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import struct
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+import zenoh.ext
+from rosbags.typesys import Stores, get_typestore
+
+POSE = "geometry_msgs/msg/PoseStamped"
+TWIST = "geometry_msgs/msg/TwistStamped"
+JOINT_STATE = "sensor_msgs/msg/JointState"
+JOY = "sensor_msgs/msg/Joy"
+BOOL = "std_msgs/msg/Bool"
+FLOAT64 = "std_msgs/msg/Float64"
+
+ROUTER_PORT = 7447
+# rmw_zenohd's shipped router config, the parts that decide routing and binding
+ROUTER_CONFIG = {
+    "mode": "router",
+    "listen": {"endpoints": [f"tcp/[::]:{ROUTER_PORT}"], "exit_on_failure": True},
+    "scouting": {
+        "multicast": {"enabled": False},
+        "gossip": {"enabled": True, "multihop": False,
+                   "target": {"router": ["router", "peer"], "peer": ["router"]},
+                   "autoconnect": {"router": [], "peer": ["router", "peer"]}},
+    },
+    "routing": {"router": {"peers_failover_brokering": False}},
+    "timestamping": {"enabled": {"router": True, "peer": True, "client": True}},
+}
+# and its shipped session config (every ROS node's)
+SESSION_CONFIG = {
+    "mode": "peer",
+    "connect": {"endpoints": [f"tcp/localhost:{ROUTER_PORT}"], "timeout_ms": {"router": -1, "peer": -1, "client": 0}},
+    "listen": {"endpoints": ["tcp/localhost:0"], "exit_on_failure": True},
+    "scouting": {
+        "multicast": {"enabled": False},
+        "gossip": {"enabled": True, "multihop": False,
+                   "target": {"router": ["router", "peer"], "peer": ["router"]},
+                   "autoconnect": {"router": [], "peer": ["router", "peer"]}},
+    },
+    "timestamping": {"enabled": {"router": True, "peer": True, "client": True}},
+}
+
+ARMS = ("MTML", "MTMR", "PSM1", "PSM2")
+PAIRS = ("MTML_PSM2", "MTMR_PSM1")
+CAMERA_TELEOP = "MTMR_MTML_ECM"  # dVRK 2.4's camera teleop: console set_scale reaches it too
+TRANSIENT_LOCAL_QOS = ":1:,1:,:,:,,"
+VOLATILE_QOS = "::,10:,:,:,,"
+PERIOD_S = 0.01  # dvrk_system.cpp: publishPeriod 10 ms
+
+
+def config(d: dict) -> zenoh.Config:
+    conf = zenoh.Config()
+    for key, value in _flatten(d):
+        conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
+def _flatten(d: dict, prefix: str = ""):  # noqa: ANN202
+    for k, v in d.items():
+        path = f"{prefix}/{k}" if prefix else k
+        if isinstance(v, dict) and k not in ("timeout_ms", "enabled", "target", "autoconnect"):
+            yield from _flatten(v, path)
+        else:
+            yield path, v
+
+
+def dds(ros_type: str) -> str:
+    pkg, kind, name = ros_type.split("/")
+    return f"{pkg}::{kind}::dds_::{name}_"
+
+
+def router() -> int:
+    try:
+        session = zenoh.open(config(ROUTER_CONFIG))
+    except Exception as exc:  # the real one: "Address already in use", then exit
+        print(f"rmw_zenohd: {exc}", file=sys.stderr, flush=True)
+        return 1
+    print(f"rmw_zenohd {session.info.zid()} listening on tcp/[::]:{ROUTER_PORT}", file=sys.stderr, flush=True)
+    stop = threading.Event()
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        stop.wait()
+    except KeyboardInterrupt:
+        pass
+    session.close()
+    return 0
+
+
+class Dvrk:
+    """The dVRK's ROS side on one robot PC: one session per node, as rmw_zenoh has it."""
+
+    def __init__(self, distro: str, domain: int, console: str) -> None:
+        self.distro, self.domain, self.console = distro, domain, console
+        self.ts = get_typestore(Stores.ROS2_HUMBLE if distro == "humble" else Stores.ROS2_JAZZY)
+        self.lock = threading.Lock()
+        self.graph: dict[str, tuple[str, str, str]] = {}  # token -> (kind, topic, type)
+        self.following = dict.fromkeys(PAIRS, False)
+        self.scales = {**dict.fromkeys(PAIRS, 1.0), CAMERA_TELEOP: 1.0}
+        self.invalid: set[str] = set()
+        self.clutch = False
+        self.set_scales: dict[str, list[float]] = {}
+        self.rejected: list[str] = []
+        self.seq = 0
+        self.sessions: list[zenoh.Session] = []
+        self.held: list = []
+        self.latched: dict[str, object] = {}
+        # dVRK 2.4's dvrk_system node: the arms, the console and the teleops
+        self.system = self._node("dvrk_system")
+
+    # rmw_zenoh's wire format ------------------------------------------------------------------
+    def type_hash(self, ros_type: str) -> str:
+        return "TypeHashNotSupported" if self.distro == "humble" else self.ts.hash_rihs01(ros_type)
+
+    def key(self, topic: str, ros_type: str) -> str:
+        return f"{self.domain}/{topic.strip('/')}/{dds(ros_type)}/{self.type_hash(ros_type)}"
+
+    def _node(self, name: str) -> zenoh.Session:
+        s = zenoh.open(config(SESSION_CONFIG))  # waits for the router, as a ROS node does
+        self.sessions.append(s)
+        zid = str(s.info.zid())
+        self.held.append(s.liveliness().declare_token(f"@ros2_lv/{self.domain}/{zid}/0/0/NN/%/%/{name}"))
+        self.held.append(s.liveliness().declare_subscriber(f"@ros2_lv/{self.domain}/**", self._on_token, history=True))
+        self._zid, self._entity = zid, 0
+        return s
+
+    def _token(self, kind: str, topic: str, ros_type: str, qos: str) -> None:
+        self._entity += 1
+        t = (f"@ros2_lv/{self.domain}/{self._zid}/0/{self._entity}/{kind}/%/%/dvrk_system/"
+             f"{topic.replace('/', '%')}/{dds(ros_type)}/{self.type_hash(ros_type)}/{qos}")
+        self.held.append(self.system.liveliness().declare_token(t))
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.graph.pop(str(sample.key_expr), None)
+            elif len(parts) == 13 and parts[2] != self._zid:
+                self.graph[str(sample.key_expr)] = (parts[5], parts[9].replace("%", "/"), parts[10])
+
+    def subscribed(self, topic: str, ros_type: str) -> bool:
+        with self.lock:
+            return any(k == "MS" and t == topic and ty == dds(ros_type) for k, t, ty in self.graph.values())
+
+    def attachment(self, gid: bytes) -> bytes:
+        self.seq += 1
+        return struct.pack("<qqB16s", self.seq, time.time_ns(), 16, gid)
+
+    def cdr(self, ros_type: str, msg: object) -> bytes:
+        return bytes(self.ts.serialize_cdr(msg, ros_type, little_endian=True))
+
+    def header(self, stamp_ns: int, frame: str) -> object:
+        T = self.ts.types
+        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
+            sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=frame)
+
+    # declaring, as dvrk_system does at start-up ----------------------------------------------------
+    def start(self) -> None:
+        s = self.system
+        self.streams: list[tuple[str, str, zenoh.Publisher, bytes]] = []
+        for arm in ARMS:
+            for suffix, typ in (("measured_cp", POSE), ("measured_cv", TWIST)):
+                topic = f"/{arm}/{suffix}"
+                self._token("MP", topic, typ, VOLATILE_QOS)
+                self.streams.append((topic, typ, s.declare_publisher(self.key(topic, typ)), topic.encode()[:16].ljust(16, b"_")))
+            if arm.startswith("MTM"):
+                topic = f"/{arm}/gripper/measured_js"
+                self._token("MP", topic, JOINT_STATE, VOLATILE_QOS)
+                self.streams.append((topic, JOINT_STATE, s.declare_publisher(self.key(topic, JOINT_STATE)), topic.encode()[:16].ljust(16, b"_")))
+        latched = [(f"/{self.console}/clutch", JOY), (f"/{self.console}/teleop/scale", FLOAT64)]
+        latched += [(f"/{p}/following", BOOL) for p in PAIRS] + [(f"/{p}/scale", FLOAT64) for p in (*PAIRS, CAMERA_TELEOP)]
+        for topic, typ in latched:
+            self._token("MP", topic, typ, TRANSIENT_LOCAL_QOS)
+            self.latched[topic] = zenoh.ext.declare_advanced_publisher(
+                s, self.key(topic, typ), cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True,
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=0.5))
+            self.held.append(self.latched[topic])
+        for topic in [f"/{p}/set_scale" for p in PAIRS] + [f"/{self.console}/teleop/set_scale"]:
+            self._token("MS", topic, FLOAT64, VOLATILE_QOS)
+            self.held.append(s.declare_subscriber(self.key(topic, FLOAT64), self._set_scale_handler(topic)))
+        # the state at start-up, published once (latched): following false, clutch released
+        for p in PAIRS:
+            self.publish_following(p)
+        self.publish_clutch()
+        for p in (*PAIRS, CAMERA_TELEOP):
+            self.publish_scale(p)
+        self.thread = threading.Thread(target=self._periodic, daemon=True)
+        self.running = True
+        self.thread.start()
+
+    def close(self) -> None:
+        self.running = False
+        self.thread.join(timeout=2)
+        for h in reversed(self.held):
+            try:
+                h.undeclare()
+            except Exception:  # noqa: BLE001  (gone with its session)
+                pass
+        for s in self.sessions:
+            s.close()
+
+    # publishing -------------------------------------------------------------------------------------
+    def _latched_put(self, topic: str, ros_type: str, msg: object) -> None:
+        self.latched[topic].put(self.cdr(ros_type, msg), attachment=self.attachment(topic.encode()[:16].ljust(16, b"_")))
+
+    def publish_following(self, pair: str) -> None:
+        self._latched_put(f"/{pair}/following", BOOL, self.ts.types[BOOL](data=self.following[pair]))
+
+    def publish_clutch(self) -> None:
+        msg = self.ts.types[JOY](header=self.header(time.time_ns(), ""), axes=np.array([], dtype=np.float32),
+                                 buttons=np.array([1 if self.clutch else 0], dtype=np.int32))
+        self._latched_put(f"/{self.console}/clutch", JOY, msg)
+
+    def publish_scale(self, teleop: str) -> None:
+        self._latched_put(f"/{teleop}/scale", FLOAT64, self.ts.types[FLOAT64](data=self.scales[teleop]))
+
+    def _periodic(self) -> None:
+        T = self.ts.types
+        k, start = 0, time.monotonic()
+        while self.running:
+            k += 1
+            t = k * PERIOD_S
+            for topic, typ, pub, gid in self.streams:
+                if not self.subscribed(topic, typ):
+                    continue  # cisst-ros publishes a periodic topic only to subscribers
+                arm = topic.split("/")[1]
+                stamp = 0 if arm in self.invalid else time.time_ns()
+                x = 0.05 * math.sin(t) + (0.1 if arm.endswith(("L", "2")) else -0.1)
+                if typ == POSE:
+                    msg = T[POSE](header=self.header(stamp, arm), pose=T["geometry_msgs/msg/Pose"](
+                        position=T["geometry_msgs/msg/Point"](x=x, y=0.0, z=-0.1),
+                        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
+                elif typ == TWIST:
+                    v3 = T["geometry_msgs/msg/Vector3"]
+                    msg = T[TWIST](header=self.header(stamp, arm), twist=T["geometry_msgs/msg/Twist"](
+                        linear=v3(x=0.05 * math.cos(t), y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0)))
+                else:
+                    msg = T[JOINT_STATE](header=self.header(stamp, arm), name=["gripper"], position=np.array([0.3]),
+                                         velocity=np.array([], dtype=float), effort=np.array([], dtype=float))
+                pub.put(self.cdr(typ, msg), attachment=self.attachment(gid))
+            time.sleep(max(0.0, start + k * PERIOD_S - time.monotonic()))
+
+    # the set_scale subscriptions -------------------------------------------------------------------
+    def _set_scale_handler(self, topic: str):  # noqa: ANN202
+        def on_sample(sample: zenoh.Sample) -> None:
+            att = sample.attachment
+            if att is None or len(att.to_bytes()) != 33:
+                self.rejected.append(f"{topic}: no rmw_zenoh attachment")  # rmw_zenoh drops it
+                return
+            try:
+                value = float(self.ts.deserialize_cdr(sample.payload.to_bytes(), FLOAT64).data)  # type: ignore[attr-defined]
+            except Exception as exc:  # noqa: BLE001
+                self.rejected.append(f"{topic}: {exc}")
+                return
+            with self.lock:
+                self.set_scales.setdefault(topic, []).append(value)
+            if topic.startswith(f"/{self.console}/"):
+                # console.cpp: every teleop of the console, the camera's included, then the echo
+                for teleop in (*PAIRS, CAMERA_TELEOP):
+                    self.scales[teleop] = value
+                    self.publish_scale(teleop)
+                self._latched_put(f"/{self.console}/teleop/scale", FLOAT64, self.ts.types[FLOAT64](data=value))
+            else:
+                pair = topic.split("/")[1]
+                self.scales[pair] = value
+                self.publish_scale(pair)
+
+        return on_sample
+
+    def state(self) -> dict:
+        with self.lock:
+            subs = sorted({t for k, t, _ in self.graph.values() if k == "MS"})
+            return {"set_scales": dict(self.set_scales), "subscribed": subs, "scales": dict(self.scales),
+                    "following": dict(self.following), "rejected": list(self.rejected), "invalid": sorted(self.invalid)}
+
+
+def dvrk(distro: str, domain: int, console: str) -> int:
+    robot = Dvrk(distro, domain, console)
+    robot.start()
+    print(json.dumps({"ready": True}), flush=True)
+    try:
+        for line in sys.stdin:
+            cmd = line.split()
+            if not cmd:
+                continue
+            if cmd[0] == "following":
+                robot.following[cmd[1]] = cmd[2] == "1"
+                robot.publish_following(cmd[1])
+            elif cmd[0] == "clutch":
+                robot.clutch = cmd[1] == "1"
+                robot.publish_clutch()
+            elif cmd[0] == "invalid":
+                (robot.invalid.add if cmd[2] == "1" else robot.invalid.discard)(cmd[1])
+            print(json.dumps(robot.state()), flush=True)
+    finally:
+        robot.close()
+    return 0
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(prog="robot_pc")
+    sub = p.add_subparsers(dest="what", required=True)
+    sub.add_parser("router")
+    d = sub.add_parser("dvrk")
+    d.add_argument("--distro", default="jazzy", choices=("jazzy", "humble"))
+    d.add_argument("--domain", type=int, default=0)
+    d.add_argument("--console", default="console")
+    args = p.parse_args()
+    if args.what == "router":
+        return router()
+    return dvrk(args.distro, args.domain, args.console)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
