@@ -29,6 +29,7 @@ nothing, each distinct line once per child.
 from __future__ import annotations
 
 import ctypes
+import json
 import os
 import signal
 import subprocess
@@ -50,6 +51,7 @@ RESTART_BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
 QUICK_EXIT_S = 10.0  # a child that stops sooner than this after its start has not really run
 GIVE_UP_AFTER = 3  # identical quick failures in a row: a permanent error, not a crash
 PROBE_S = 1.0  # how long to look for another pipeline's arbiter before starting one
+CLIENT_PROBE_S = 3.0  # how long the probe of a client waits for its router
 PARENT_ENV = "SIMS_SUPERVISOR_PID"  # set in a child's environment: the pid it dies with
 PR_SET_PDEATHSIG = 1
 
@@ -126,7 +128,17 @@ def check_namespace_free(settings: Settings, wait_s: float = PROBE_S) -> None:
             got.set()
 
     zenoh.try_init_log_from_env()
-    with zenoh.open(zenoh_config(settings)) as session:
+    conf = zenoh_config(settings)
+    if json.loads(conf.get_json("mode")) == "client":  # a client waits for its router for good: not the probe
+        conf.insert_json5("connect/timeout_ms", str(round(CLIENT_PROBE_S * 1000)))
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError:
+        # no router yet: nothing to collide with now; the services wait for it
+        print(f"sims up: the bus is not reachable yet; namespace {settings.namespace!r} not checked for another "
+              "pipeline", file=sys.stderr)
+        return
+    with session:
         sub = session.liveliness().declare_subscriber(keys.alive(settings.namespace, "msf-arbiter", "*"), on_token,
                                                       history=True)
         got.wait(wait_s)

@@ -63,6 +63,13 @@ def test_a_second_pipeline_in_one_namespace_is_refused(bus) -> None:
         assert [k for k in watch.stats if k.startswith("msf-arbiter/")] == arbiters, "one arbiter, the first"
 
 
+def test_a_client_without_its_router_yet_is_not_held_by_the_namespace_check(bus) -> None:
+    """Clients wait for their router for good; the check before starting must not."""
+    r = run_cli("up", "--no-trainer", "--duration", "2", "--mode", "client", *bus.args, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "not checked for another pipeline" in r.stderr, r.stderr
+
+
 def test_a_service_that_exits_cleanly_is_restarted_and_it_is_said(bus) -> None:
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
