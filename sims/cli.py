@@ -273,7 +273,8 @@ def main(argv: list[str] | None = None) -> int:
 
 # flags that are a quantity above zero wherever they appear (a NaN, an inf or a negative
 # one is an error naming the flag, before anything starts)
-POSITIVE_FLAGS = {"duration": "--duration", "timeout": "--timeout", "rate": "--rate", "max_gap": "--max-gap"}
+POSITIVE_FLAGS = {"duration": "--duration", "timeout": "--timeout", "rate": "--rate", "max_gap": "--max-gap",
+                  "count": "--count", "window": "--window", "runs": "--runs"}
 
 
 def check_numbers(args: argparse.Namespace) -> None:

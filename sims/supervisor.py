@@ -101,6 +101,17 @@ def service_commands(settings: Settings, impls: list[str] | None = None, source:
     return cmds
 
 
+def check_impls(settings: Settings, impls: list[str] | None) -> None:
+    """Every estimator asked for is registered (else each of its children would fail
+    three times before the supervisor gives up)."""
+    from services.intent_estimator.estimators import available
+
+    names = available()
+    unknown = [i for i in dict.fromkeys([settings.arbiter_estimator, *(impls or [])]) if i not in names]
+    if unknown:
+        raise ConfigError(f"setting 'impl': unknown estimator {unknown[0]!r} (available: {', '.join(names)})")
+
+
 def check_endpoints(settings: Settings) -> None:
     """Endpoints every child would share and that cannot work shared: one a service both
     listens on and connects to (only the first child could bind it; the rest would
@@ -157,6 +168,7 @@ class Supervisor:
     def __init__(self, settings: Settings, impls: list[str] | None = None, source: list[str] | None = None,
                  trainer: bool = False, check: bool = True) -> None:
         self.settings = settings
+        self._impls = impls
         self._check = check
         self._tmp = tempfile.TemporaryDirectory(prefix="sims-up-")
         config = Path(self._tmp.name) / "settings.json"
@@ -199,6 +211,7 @@ class Supervisor:
 
     def start(self) -> None:
         if self._check:
+            check_impls(self.settings, self._impls)
             check_endpoints(self.settings)
             check_namespace_free(self.settings)
         # the arbiter and estimators first: the bridge's first frames then find them
@@ -298,6 +311,7 @@ def up_in_process(settings: Settings, impls: list[str] | None = None, duration_s
                   trainer: bool = True, source: str = "sim", input_path: Path | None = None) -> int:
     from sims.runtime import Composition
 
+    check_impls(settings, impls)
     check_endpoints(settings)
     check_namespace_free(settings)
     services = in_process_services(settings, impls, source, input_path, trainer)

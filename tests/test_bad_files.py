@@ -73,6 +73,7 @@ def json_variants() -> dict[str, bytes]:
         "nested.json": b"[" * DEPTH + b"]" * DEPTH,
         "nan.json": b'{"version": 1, "m": NaN, "weights": [1, 1, 1], '
                     b'"centers": {"f1": [0.1, 0.5, 0.9], "f2": [0.1, 0.5, 0.9], "f3": [0.1, 0.5, 0.9]}}',
+        "huge-int.json": b'{"version": 1' + b"0" * 5000 + b'}',
         "huge.json": b'{"version": 1e999, "m": 1e999, "weights": [1e999, 1, 1], '
                      b'"centers": {"f1": [0.1, 0.5, 0.9], "f2": [0.1, 0.5, 0.9], "f3": [0.1, 0.5, 0.9]}}',
     }
@@ -211,6 +212,8 @@ def test_every_file_reading_command_answers_a_bad_file_with_one_line(tmp_path, g
     (["health", "msf-arbiter", "--timeout", "-1", "{bus}"], "timeout"),
     (["health", "msf-arbiter", "--timeout", "nan", "{bus}"], "timeout"),
     (["topics", "hz", "kinematics", "--duration", "inf", "{bus}"], "duration"),
+    (["topics", "echo", "kinematics", "--count", "0", "{bus}"], "count"),
+    (["bench", "--runs", "0", "--out", "{tmp}/b.json"], "runs"),
     (["replay", "{tmp}/x.mcap", "--rate", "nan"], "rate"),
     (["report", "{good}", "--out", "{tmp}/r", "--max-gap", "0"], "max-gap"),
     (["report", "{good}", "--out", "{tmp}/r", "--max-gap", "nan"], "max-gap"),

@@ -41,6 +41,15 @@ def test_conflicting_endpoints_are_refused_in_one_line(bus) -> None:
     assert len(lines) == 1 and "is also a --connect endpoint" in lines[0] and bus.endpoint in lines[0], lines
 
 
+def test_an_unknown_estimator_is_refused_before_anything_starts(bus) -> None:
+    for argv in (["up", "--impl", "nosuch"], ["up", "--estimator", "nosuch"], ["demo", "--estimator", "nosuch"]):
+        r = run_cli(*argv, "--no-trainer" if argv[0] == "up" else "--no-record", "--duration", "20", *bus.args,
+                    timeout=60)
+        assert r.returncode == 2, (argv, r.stderr)
+        lines = lines_of(r.stderr)
+        assert len(lines) == 1 and "unknown estimator 'nosuch'" in lines[0], (argv, lines)
+
+
 def test_a_second_pipeline_in_one_namespace_is_refused(bus) -> None:
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)

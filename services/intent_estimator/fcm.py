@@ -133,6 +133,8 @@ def load_model(path: Path | str | None = None) -> FcmModel:
         raise InputError(f"model file {path}: not JSON ({exc.msg}, line {exc.lineno})") from None
     except RecursionError:
         raise InputError(f"model file {path}: nested too deeply to be a model") from None
+    except ValueError as exc:  # a number of more digits than Python converts
+        raise InputError(f"model file {path}: not a model ({exc})") from None
     try:
         return validate_model(data)
     except ModelRejected as exc:
