@@ -159,6 +159,15 @@ def check_namespace_free(settings: Settings, wait_s: float = PROBE_S) -> None:
                             "alive): stop it, or start this one with --namespace NAME")
 
 
+def _how(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"was killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"was killed by signal {-rc}"
+    return f"exited with {rc}"
+
+
 def _last_error(lines: list[str]) -> str | None:
     errors = [line for line in lines if line.startswith("sims: error: ")]
     return (errors or lines or [None])[-1]
@@ -244,13 +253,13 @@ class Supervisor:
                     if len(last) == GIVE_UP_AFTER and len(set(last)) == 1:
                         why = (child.error or f"exit {rc}").removeprefix("sims: error: ")
                         self.gave_up = (f"{child.name} stopped {GIVE_UP_AFTER} times in a row within "
-                                        f"{QUICK_EXIT_S:g} s of starting, each with exit {rc}: {why}")
+                                        f"{QUICK_EXIT_S:g} s of starting ({_how(rc)} each time): {why}")
                         self.stop.set()
                         return
                 wait = RESTART_BACKOFF_S[min(child.restarts, len(RESTART_BACKOFF_S) - 1)]
                 if time.monotonic() - child.started < wait:
                     continue
-                print(f"sims up: {child.name} exited with {rc}; restarting", file=sys.stderr, flush=True)
+                print(f"sims up: {child.name} {_how(rc)}; restarting", file=sys.stderr, flush=True)
                 child.restarts += 1
                 self._start(child)
 

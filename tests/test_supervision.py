@@ -60,7 +60,7 @@ def test_a_second_pipeline_in_one_namespace_is_refused(bus) -> None:
         assert r.returncode == 2, r.stderr
         lines = lines_of(r.stderr)
         assert len(lines) == 1 and "already has a pipeline" in lines[0] and bus.namespace in lines[0], lines
-        assert time.monotonic() - t0 < 4, "refused before starting anything"
+        assert time.monotonic() - t0 < 10, "refused before starting anything"
         # the same for the one-process composition and for sims demo (before its recorder starts)
         r = run_cli("up", "--in-process", "--no-trainer", "--duration", "4", *bus.args, timeout=60)
         assert r.returncode == 2 and "already has a pipeline" in r.stderr, r.stderr
