@@ -17,8 +17,11 @@ compressed and closed at least once a second, so a recorder that is killed outri
 loses at most the last second; one that gets Ctrl-C or SIGTERM finishes the file.
 
 Reading is linear and forgiving: a truncated file (no footer) or a corrupt chunk gives
-every message that can still be read, with a warning on the ``sims`` logger; a file that
-is not MCAP at all is an :class:`InputError`. Pure: no Zenoh here.
+every message that can still be read (channels from the summary when the chunk that
+declared them is lost), with one warning on the ``sims`` logger saying how much was
+recovered; a file that is not MCAP at all, or with nothing readable, is an
+:class:`InputError`. :func:`recover` writes what was read as a finished recording.
+Pure: no Zenoh here.
 """
 
 from __future__ import annotations
