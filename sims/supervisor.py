@@ -112,15 +112,27 @@ def check_impls(settings: Settings, impls: list[str] | None) -> None:
         raise ConfigError(f"setting 'impl': unknown estimator {unknown[0]!r} (available: {', '.join(names)})")
 
 
-def check_endpoints(settings: Settings) -> None:
-    """Endpoints every child would share and that cannot work shared: one a service both
-    listens on and connects to (only the first child could bind it; the rest would
-    connect to it and, listening nowhere, never link to each other)."""
+def check_endpoints(settings: Settings, processes: bool = True) -> None:
+    """Endpoints that cannot work as given: one a service both listens on and connects
+    to; and, with the services as processes, a listen endpoint with a fixed port, which
+    every child would try to bind: only the first can, and the others, listening
+    nowhere, never link to each other (tried: only one service was reachable)."""
     z = settings.zenoh
     both = sorted({e.strip() for e in z.listen} & {e.strip() for e in z.connect})
     if both:
         raise ConfigError(f"setting 'zenoh.listen': {', '.join(both)} is also a --connect endpoint; every service "
                           "would listen on it and connect to it, and they would not link (give it to --connect alone)")
+    fixed = [e for e in z.listen if _port(e) not in (None, 0)]
+    if processes and fixed:
+        raise ConfigError(f"setting 'zenoh.listen': {fixed[0]} has a fixed port and every service of sims up would "
+                          "listen on it; only the first can, and the others would not link (use port 0, or "
+                          "--in-process)")
+
+
+def _port(endpoint: str) -> int | None:
+    address = endpoint.split("#", 1)[0].split("?", 1)[0]
+    head, sep, port = address.rpartition(":")
+    return int(port) if sep and "/" in head and port.isdigit() else None
 
 
 def check_namespace_free(settings: Settings, wait_s: float = PROBE_S) -> None:
@@ -321,7 +333,7 @@ def up_in_process(settings: Settings, impls: list[str] | None = None, duration_s
     from sims.runtime import Composition
 
     check_impls(settings, impls)
-    check_endpoints(settings)
+    check_endpoints(settings, processes=False)
     check_namespace_free(settings)
     services = in_process_services(settings, impls, source, input_path, trainer)
     print(f"sims up --in-process: {len(services)} services in one process, namespace {settings.namespace!r}; "

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from sims.runtime import Node
-from tests.conftest import run_cli
+from tests.conftest import free_port, run_cli
 from tests.test_live import Watch, _children
 
 pytestmark = pytest.mark.integration
@@ -39,6 +39,12 @@ def test_conflicting_endpoints_are_refused_in_one_line(bus) -> None:
     assert r.returncode == 2, r.stderr
     lines = lines_of(r.stderr)
     assert len(lines) == 1 and "is also a --connect endpoint" in lines[0] and bus.endpoint in lines[0], lines
+    # a fixed listen port: every child would bind it, one could (only that one was reachable)
+    other = f"tcp/127.0.0.1:{free_port()}"
+    r = run_cli("up", "--no-trainer", "--duration", "4", "--listen", other, *bus.args, timeout=60)
+    assert r.returncode == 2, r.stderr
+    lines = lines_of(r.stderr)
+    assert len(lines) == 1 and "has a fixed port" in lines[0] and other in lines[0], lines
 
 
 def test_an_unknown_estimator_is_refused_before_anything_starts(bus) -> None:
