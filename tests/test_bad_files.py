@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import os
 import random
+import signal
 import struct
 
 import msgpack
@@ -37,7 +38,7 @@ def jigsaws_text(frames: int = 40) -> str:
     return "\n".join(rows) + "\n"
 
 
-def kinematics_variants(tmp, good_kin: bytes, good_mcap: bytes) -> dict[str, bytes]:
+def kinematics_variants(good_kin: bytes, good_mcap: bytes) -> dict[str, bytes]:
     """Bad versions of every kinematics input format, by name (the suffix picks the reader)."""
     rnd = random.Random(7).randbytes
     text = jigsaws_text().encode()
@@ -98,6 +99,7 @@ def outcome(argv: list[str], capsys, caplog) -> tuple[int, list[str]]:  # noqa: 
     caplog.clear()
     capsys.readouterr()
     escaped = []
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}  # commands install their own
     with caplog.at_level(logging.WARNING):
         try:
             rc = cli.main(argv)
@@ -105,6 +107,9 @@ def outcome(argv: list[str], capsys, caplog) -> tuple[int, list[str]]:  # noqa: 
             rc = exc.code if isinstance(exc.code, int) else 2
         except BaseException as exc:  # noqa: BLE001 - that is what the test looks for
             rc, escaped = -1, [f"Traceback: {type(exc).__name__}: {str(exc)[:200]}"]
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line.strip()]
     lines += [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
@@ -165,7 +170,7 @@ def test_every_file_reading_command_answers_a_bad_file_with_one_line(tmp_path, g
             problems.append(bad)
         checked += 1
 
-    for name, data in kinematics_variants(tmp_path, good["kin"].read_bytes(), good["mcap"].read_bytes()).items():
+    for name, data in kinematics_variants(good["kin"].read_bytes(), good["mcap"].read_bytes()).items():
         path = bad / name
         path.write_bytes(data)
         cut = name.startswith("truncated")  # a recording cut short gives what it holds
