@@ -288,7 +288,13 @@ def test_an_mcap_replayed_twice_by_sims_replay_gives_fresh_scales_both_times(bus
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
         arrived: list[tuple[str, float, bool]] = []
-        node.subscribe(keys.kinematics(node.ns), KinematicsFrame, lambda f: arrived.append(("frame", time.monotonic(), False)))
+        sources: list[set[str]] = [set()]
+
+        def on_frame(f: KinematicsFrame) -> None:
+            arrived.append(("frame", time.monotonic(), False))
+            sources[-1].add(f.header.source)
+
+        node.subscribe(keys.kinematics(node.ns), KinematicsFrame, on_frame)
         node.subscribe(keys.msf(node.ns), Scale, lambda s: arrived.append(("scale", time.monotonic(), s.failsafe)))
         for argv in PIPELINE:
             bus.start(*argv)
@@ -304,3 +310,6 @@ def test_an_mcap_replayed_twice_by_sims_replay_gives_fresh_scales_both_times(bus
             fresh = [t for kind, t, failsafe in got if kind == "scale" and not failsafe]
             assert len(fresh) >= 0.9 * len(frames), (attempt, len(fresh))  # before: 0 the second time
             assert fresh[0] - first_frame < RECOVERY_S
+            sources.append(set())
+        # republished unchanged: the recording's own identity (none, here) both times
+        assert sources[:2] == [{""}, {""}]
