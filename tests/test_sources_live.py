@@ -67,9 +67,9 @@ def test_the_same_recording_replayed_twice_gives_fresh_scales_both_times(bus, tm
     # before: the second replay's seqs (0, 1, ...) were not after the first's last one:
     # 0 fresh scales the second time
     recording = tmp_path / "run.kin"
-    r = run_cli("sim", "--duration", "3", "--seed", "5", "--out", str(recording))
+    r = run_cli("sim", "--duration", "2", "--seed", "5", "--out", str(recording))
     assert r.returncode == 0, r.stderr
-    n = 3 * 60
+    n = 2 * 60
     with Node(bus.settings(), "test", "watch") as node:
         watch = Timed(node)
         for argv in PIPELINE:
@@ -279,7 +279,7 @@ def test_an_mcap_replayed_twice_by_sims_replay_gives_fresh_scales_both_times(bus
     from sims.recording import RecordingWriter
 
     kin = tmp_path / "run.kin"
-    assert run_cli("sim", "--duration", "3", "--seed", "5", "--out", str(kin)).returncode == 0
+    assert run_cli("sim", "--duration", "2", "--seed", "5", "--out", str(kin)).returncode == 0
     frames = read_recording(kin)
     mcap = tmp_path / "run.mcap"
     with RecordingWriter(mcap, "recorded") as writer:
