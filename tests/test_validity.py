@@ -298,3 +298,17 @@ def test_property_any_accepted_model_live_and_offline_give_the_same_trace(data, 
     assert live == offline
     for msf in live.values():
         assert math.isfinite(msf) and s.msf_min <= msf <= s.msf_max
+
+
+def test_an_estimator_with_a_bad_model_version_sends_nothing():
+    class Versioned(IntentEstimator):
+        name = "versioned"
+        model_version = -1
+
+        def estimate(self, f1, f2, f3):  # noqa: ANN001, ANN201
+            return (0.0, 1.0, 0.0), 1, 1.0
+
+    est = Versioned()
+    assert est.checked(0.1, 0.1, 0.1) is None and "model_version" in est.problem
+    est.model_version = 3
+    assert est.checked(0.1, 0.1, 0.1) == ((0.0, 1.0, 0.0), 1, 1.0) and est.problem is None

@@ -58,6 +58,8 @@ class IntentEstimator:
         """``estimate``, or None when it breaks the contract (``problem`` says how)."""
         out = self.estimate(f1, f2, f3)
         self.problem = estimate_problem(out)
+        if self.problem is None and not (type(self.model_version) is int and self.model_version >= 0):
+            self.problem = f"model_version {self.model_version!r} is not an int >= 0"
         return None if self.problem else out
 
     def step(self, features: Features) -> Intent | None:
