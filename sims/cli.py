@@ -395,6 +395,9 @@ def _tools(args: argparse.Namespace, settings: Settings) -> int:
     """Recording, replay, the topic tools, top and the report."""
     if args.command == "record":
         from sims.recorder import record
+        from sims.supervisor import follow_parent
+
+        follow_parent()  # the demo's recorder stops (and finishes its file) when the demo dies
 
         print(record(settings, args.out, args.keys, args.duration, overwrite=args.force).line(), file=sys.stderr)
     elif args.command == "replay":

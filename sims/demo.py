@@ -18,7 +18,7 @@ from sims.config import Settings
 from sims.messages import LABELS, Intent, KinematicsFrame, Scale, Stats
 from sims.runtime import Node, install_signal_handlers, percentile
 from sims.errors import InputError, ServicesError
-from sims.supervisor import Supervisor, check_endpoints, check_impls, check_namespace_free
+from sims.supervisor import Supervisor, check_endpoints, check_impls, check_namespace_free, child_env
 
 
 class Observer:
@@ -145,8 +145,9 @@ class Recorder:
         self._tmp = tempfile.TemporaryDirectory(prefix="sims-demo-")
         config = Path(self._tmp.name) / "settings.json"
         config.write_text(settings.model_dump_json())
+        # it dies with the demo (and finishes the file) even when the demo is killed outright
         self.proc = subprocess.Popen([sys.executable, "-m", "sims", "record", str(path), "--config", str(config)],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=child_env())
         self.line = ""
 
     def wait_ready(self, node: Node, obs: Observer) -> bool:

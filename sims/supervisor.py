@@ -56,6 +56,11 @@ PARENT_ENV = "SIMS_SUPERVISOR_PID"  # set in a child's environment: the pid it d
 PR_SET_PDEATHSIG = 1
 
 
+def child_env() -> dict[str, str]:
+    """The environment for a child that must die with this process (see :func:`follow_parent`)."""
+    return {**os.environ, PARENT_ENV: str(os.getpid())}
+
+
 def follow_parent() -> None:
     """In a child of ``sims up``: SIGTERM when the supervisor dies, even by SIGKILL.
 
@@ -203,7 +208,7 @@ class Supervisor:
         self.stop = threading.Event()
         self.gave_up: str | None = None  # the permanent error that stopped everything
         self._lock = threading.Lock()
-        self._env = {**os.environ, PARENT_ENV: str(os.getpid())}
+        self._env = child_env()
 
     def _start(self, child: Child) -> None:
         # the services print nothing but errors and warnings, one line each: read them,

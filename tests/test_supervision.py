@@ -156,6 +156,25 @@ def test_children_die_with_sims_up_even_by_kill_9(bus) -> None:
         assert len(watch.scales) == n, "nothing scales once sims up is gone"
 
 
+def test_a_demo_killed_outright_takes_its_services_and_its_recorder(bus, tmp_path) -> None:
+    from sims.recording import RecordingReader
+
+    rec = tmp_path / "demo.mcap"
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        demo = bus.start("demo", "--duration", "60", "--quiet", "--record", str(rec))
+        assert watch.wait_for(lambda: {"recorder", "msf-arbiter", "bridge"} <= watch.services()
+                              and len(watch.scales) > 30, 40), watch.services()
+        kids = _children(demo.pid)
+        assert any(" record " in cmd for cmd in kids.values()) and len(kids) == 7, kids
+        demo.send_signal(signal.SIGKILL)
+        demo.wait(timeout=5)
+        assert wait_until(lambda: not any(Path(f"/proc/{p}").exists() for p in kids), 10), \
+            [cmd for p, cmd in kids.items() if Path(f"/proc/{p}").exists()]
+    reader = RecordingReader(rec)
+    assert sum(1 for _ in reader.messages()) > 30 and reader.complete, "the recorder finished its file on SIGTERM"
+
+
 def test_ctl_refuses_an_estimator_that_is_not_running_and_top_shows_the_driving_one(bus) -> None:
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
