@@ -313,3 +313,26 @@ def test_an_mcap_replayed_twice_by_sims_replay_gives_fresh_scales_both_times(bus
             sources.append(set())
         # republished unchanged: the recording's own identity (none, here) both times
         assert sources[:2] == [{""}, {""}]
+
+
+def test_an_intent_naming_the_other_arm_than_its_key_is_refused(bus) -> None:
+    # before: the arbiter took the payload's arm: coarse intents saying arm=right, sent on
+    # the left arm's key, drove the right arm and the applied MSF up
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        bus.start("run", "msf-arbiter")
+        assert watch.wait_for(lambda: "msf-arbiter" in watch.services(), 20)
+        pub = node.publisher(keys.intent(node.ns, "left", "fcm"))
+        start = time.time_ns()
+        for k in range(30):
+            pub.put(_intent(k, 2, start + round(k / 60 * 1e9), arm="right"))
+            watch.serve(1 / 60)
+        watch.serve(0.5)
+
+        def counted() -> bool:
+            st = _stat(watch, "msf-arbiter")
+            return st is not None and st.dropped.get("wrong_arm", 0) == 30
+
+        assert watch.wait_for(counted, 5), _stat(watch, "msf-arbiter")
+        assert not watch.msf, "no intent moved the MSF"
+        assert all(s.msf == 0.2 and s.failsafe for s in watch.scales)
