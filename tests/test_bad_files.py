@@ -194,6 +194,11 @@ def test_every_file_reading_command_answers_a_bad_file_with_one_line(tmp_path, g
         path.write_bytes(data)
         check(["offline", str(good["txt"]), "--out", str(out / "m.csv"), "--model", str(path)], False)
         check(["config", "show", "--config", str(path)], name == "empty.json")  # no settings: the defaults
+        user = tmp_path / "users" / name / "fz"  # a user's profile holding a bad model
+        user.mkdir(parents=True)
+        (user / "both-v0001.json").write_bytes(data)
+        check(["offline", str(good["txt"]), "--out", str(out / "u.csv"), "--set", "user=fz",
+               "--set", f"profiles_dir={user.parent}"], False)
     for name, data in json_variants().items():  # a zenoh config file is JSON5
         path = bad / f"{name}5"
         path.write_bytes(data)
