@@ -336,3 +336,44 @@ def test_an_intent_naming_the_other_arm_than_its_key_is_refused(bus) -> None:
         assert watch.wait_for(counted, 5), _stat(watch, "msf-arbiter")
         assert not watch.msf, "no intent moved the MSF"
         assert all(s.msf == 0.2 and s.failsafe for s in watch.scales)
+
+
+def test_a_model_at_version_1e9_is_refused_and_the_next_version_still_taken(bus) -> None:
+    # before: a model published with version 1e9 was taken (its centres pinned the label)
+    # and every later refit (version 2, 3, ...) was refused as not newer
+    from services.intent_estimator.fcm import load_model
+    from sims.messages import Features, ModelUpdate
+
+    shipped = load_model()  # version 1
+    pinning = {"f1": (0.0, 0.001, 0.002), "f2": (0.0, 0.001, 0.002), "f3": (0.0, 0.001, 0.002)}  # a spoofed fit
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        intents: list[Intent] = []
+        node.subscribe(keys.intent(node.ns, "left", "fcm"), Intent, intents.append)
+        bus.start("run", "intent-estimator", "--arm", "left", "--impl", "fcm")
+        assert watch.wait_for(lambda: "intent-estimator" in watch.services(), 20)
+        models = node.publisher(keys.model(node.ns, "left"))
+        features = node.publisher(keys.features(node.ns, "left"))
+
+        def model(version: int, centers) -> bytes:  # noqa: ANN001
+            m = shipped.model_copy(update={"version": version, "centers": centers})
+            return encode(ModelUpdate(header=Header(seq=version, stamp_ns=1), arm="left", model=m))
+
+        def estimate(seq: int) -> Intent:
+            n = len(intents)
+            features.put(encode(Features(header=Header(seq=seq, stamp_ns=seq), arm="left", f1=0.05, f2=0.0, f3=0.0)))
+            assert watch.wait_for(lambda: len(intents) > n, 5)
+            return intents[-1]
+
+        models.put(model(10**9, pinning))
+        watch.serve(0.3)
+        first = estimate(1)
+        assert first.model_version == 1 and first.label == 0  # slow, aligned: fine, on the shipped model
+        models.put(model(2, shipped.centers))  # the trainer's next
+        assert watch.wait_for(lambda: estimate(2).model_version == 2, 5)
+
+        def counted() -> bool:
+            st = _stat(watch, "intent-estimator")
+            return st is not None and st.dropped.get("model_version", 0) == 1
+
+        assert watch.wait_for(counted, 5), _stat(watch, "intent-estimator")
