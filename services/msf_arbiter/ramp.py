@@ -177,7 +177,8 @@ class MsfArbiter:
             msf = state.msf + step if label == COARSE else state.msf - step
             state.msf = min(max(msf, p.msf_min), p.msf_max)
         state.seq, state.stamp_ns, state.seen_ns = seq, stamp_ns, now_ns
-        self.sources.seen_ns = now_ns  # the followed source is fresh while an arm is
+        if self.sources.seen_ns is None or now_ns > self.sources.seen_ns:
+            self.sources.seen_ns = now_ns  # the followed source is fresh while an arm is
         state.history.append((seq, state.msf))
         for other in self.arms.values():
             if other is not state and other.seq < seq and other.seen_ns is not None and now_ns - other.seen_ns <= stale_ns:
