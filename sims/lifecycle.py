@@ -81,7 +81,10 @@ def train(settings: Settings, recordings: list[Path]) -> int:
             if frame.stale:
                 continue
             for arm in ARMS:
-                seq = buffers[arm].add(*extractors[arm].update(frame))
+                extractor = extractors[arm]
+                if extractor.admit(frame, frame.header.stamp_ns) is not None:
+                    continue  # as the live extractor: out of range, or refused by the seq rule
+                seq = buffers[arm].add(*extractor.update(frame))
                 if seq is not None:
                     sequences[arm].append(seq)
     version = profile.next_version(pdir)
