@@ -135,7 +135,7 @@ def main(settings: Settings, arm: str, impl: str, duration_s: float | None = Non
             after = json.dumps({"after": state.estimator.model_version})
             node.session.get(keys.model(ns, arm), on_reply, payload=after, timeout=1.0)
 
-        # the current model, now: whoever serves the model key (the trainer) answers.
+        # the model after ours, now: whoever serves the model key (the trainer) answers.
         # Asked again shortly after, in case the trainer was not yet discovered.
         asks = iter((0, 1, 2))
 
