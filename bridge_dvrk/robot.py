@@ -117,7 +117,9 @@ def diagnose(s: LinkState) -> list[str]:
         return [f"no {'router' if s.mode == 'client' else 'router or peer'} linked at {where}"]
     out: list[str] = []
     if s.source == "rmw_zenoh" and s.robot_nodes == 0:
-        out.append(f"no robot node seen on ROS domain {s.domain_id} (is the dVRK running, ROS_DOMAIN_ID right?)")
+        hint = ("; rmw_zenohd forwards nothing to a peer of another host: dvrk.zenoh_mode = client"
+                if s.mode == "peer" else " (is the dVRK running, ROS_DOMAIN_ID right?)")
+        out.append(f"no robot node seen on ROS domain {s.domain_id}{hint}")
     if s.distro is None:
         out.append("ROS distro unknown: waiting for the robot's graph (or set dvrk.ros_distro)")
         return out
@@ -151,7 +153,8 @@ class RobotLink:
         self.on_sample = on_sample
         self.state = LinkState(source=source, endpoint=d.endpoint, mode=d.zenoh_mode, domain_id=d.domain_id,
                                streams=tuple(t.name for t in topics.inputs if not t.latched),
-                               latched=tuple(t.name for t in topics.inputs if t.latched))
+                               # the console's scale echo only follows a request: no state to wait for
+                               latched=tuple(t.name for t in topics.inputs if t.latched and t.role != "console_scale"))
         self.configured: Distro | None = None if d.ros_distro == "auto" else d.ros_distro
         self.cdr: Cdr | None = None
         self.scheme: Scheme | None = None

@@ -9,8 +9,11 @@ of bridge_dvrk.ros (which it checks):
   publishes a topic only when a subscription for it (same name and type) is in it.
 - ros2dds: data on ``{namespace}/{topic}``, raw CDR, no tokens.
 
-The console part subscribes to set_scale on the exact key its ROS subscription would,
-decodes every sample with rosbags and echoes the applied scale on /console/teleop/scale.
+The console part subscribes to set_scale (the console's and each PSM teleop's) on the
+exact key its ROS subscription would, decodes every sample with rosbags and reports the
+applied scale on each teleop's ``/{MTM}_{PSM}/scale`` (and the console's request echo on
+/console/teleop/scale). This fake is one peer on the test's loopback bus: for the robot
+PC's real topology (rmw_zenohd, localhost-only nodes, latched events) see robot_pc.py.
 Production code never imports this module.
 """
 
@@ -33,6 +36,8 @@ BOOL = "std_msgs/msg/Bool"
 FLOAT64 = "std_msgs/msg/Float64"
 
 ENTITY_KINDS = ("NN", "MP", "MS", "SS", "SC")
+PAIRS = ("MTML_PSM2", "MTMR_PSM1")
+SET_SCALES = ("/console/teleop/set_scale", *(f"/{p}/set_scale" for p in PAIRS))
 
 
 def dds(ros_type: str) -> str:
@@ -152,8 +157,8 @@ class FakeDvrk:
             self._held.append(self.session.liveliness().declare_subscriber(
                 f"@ros2_lv/{self.domain}/**", self._on_token, history=True))
             self._declare_tokens()
-        set_scale = self.key("/console/teleop/set_scale", FLOAT64)
-        self._held.append(self.session.declare_subscriber(set_scale, self._on_set_scale))
+        for topic in SET_SCALES:
+            self._held.append(self.session.declare_subscriber(self.key(topic, FLOAT64), self._on_set_scale))
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -166,10 +171,12 @@ class FakeDvrk:
         qos = "::,10:,:,:,,"
         tokens = [f"{base}/0/NN/%/%/console"]
         pubs = [("/MTML/measured_cp", POSE), ("/MTMR/measured_cp", POSE), ("/PSM1/measured_cp", POSE),
-                ("/PSM2/measured_cp", POSE), ("/console/clutch", JOY), ("/console/teleop/scale", FLOAT64)]
+                ("/PSM2/measured_cp", POSE), ("/console/clutch", JOY), ("/console/teleop/scale", FLOAT64),
+                ("/MTML_PSM2/scale", FLOAT64), ("/MTMR_PSM1/scale", FLOAT64)]
         for i, (topic, typ) in enumerate(pubs, start=1):
             tokens.append(f"{base}/{i}/MP/%/%/console/{topic.replace('/', '%')}/{dds(typ)}/{self.type_hash(typ)}/{qos}")
-        tokens.append(f"{base}/99/MS/%/%/console/%console%teleop%set_scale/{dds(FLOAT64)}/{self.type_hash(FLOAT64)}/{qos}")
+        for i, topic in enumerate(SET_SCALES, start=90):
+            tokens.append(f"{base}/{i}/MS/%/%/console/{topic.replace('/', '%')}/{dds(FLOAT64)}/{self.type_hash(FLOAT64)}/{qos}")
         for t in tokens:
             self._held.append(self.session.liveliness().declare_token(t))
 
@@ -236,8 +243,9 @@ class FakeDvrk:
     def following(self, mtm: str, psm: str, value: bool) -> bool:
         return self.publish(f"/{mtm}_{psm}/following", BOOL, self.cdr(BOOL, data=value))
 
-    def report_scale(self, value: float) -> bool:
-        return self.publish("/console/teleop/scale", FLOAT64, self.cdr(FLOAT64, data=value))
+    def report_scale(self, value: float, pairs: tuple[str, ...] = PAIRS) -> bool:
+        """The teleops' applied scale (someone, or the console, set it)."""
+        return all([self.publish(f"/{pair}/scale", FLOAT64, self.cdr(FLOAT64, data=value)) for pair in pairs])
 
     # the console's set_scale subscription ---------------------------------------------------
     def _on_set_scale(self, sample: zenoh.Sample) -> None:
@@ -262,7 +270,13 @@ class FakeDvrk:
         with self._lock:
             self.set_scales.append(SetScale(value, str(sample.key_expr), time.monotonic(), att))
         if self.echo_scale:
-            self.report_scale(value if self.override_scale is None else self.override_scale)
+            applied = value if self.override_scale is None else self.override_scale
+            key = str(sample.key_expr)
+            if "console" in key:  # the console sets every teleop, then echoes the request
+                self.report_scale(applied)
+                self.publish("/console/teleop/scale", FLOAT64, self.cdr(FLOAT64, data=value))
+            else:
+                self.report_scale(applied, tuple(p for p in PAIRS if f"/{p}/" in f"/{key}/"))
 
     def values(self) -> list[float]:
         with self._lock:

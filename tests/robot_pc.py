@@ -268,7 +268,9 @@ class Dvrk:
                     continue  # cisst-ros publishes a periodic topic only to subscribers
                 arm = topic.split("/")[1]
                 stamp = 0 if arm in self.invalid else time.time_ns()
-                x = 0.05 * math.sin(t) + (0.1 if arm.endswith(("L", "2")) else -0.1)
+                # the left hand transports (fast: coarse), the right one holds still
+                amp, w = (0.12, 2.0) if arm in ("MTML", "PSM2") else (0.002, 2.0)
+                x = amp * math.sin(w * t) + (0.1 if arm in ("MTML", "PSM2") else -0.1)
                 if typ == POSE:
                     msg = T[POSE](header=self.header(stamp, arm), pose=T["geometry_msgs/msg/Pose"](
                         position=T["geometry_msgs/msg/Point"](x=x, y=0.0, z=-0.1),
@@ -276,7 +278,7 @@ class Dvrk:
                 elif typ == TWIST:
                     v3 = T["geometry_msgs/msg/Vector3"]
                     msg = T[TWIST](header=self.header(stamp, arm), twist=T["geometry_msgs/msg/Twist"](
-                        linear=v3(x=0.05 * math.cos(t), y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0)))
+                        linear=v3(x=amp * w * math.cos(w * t), y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0)))
                 else:
                     msg = T[JOINT_STATE](header=self.header(stamp, arm), name=["gripper"], position=np.array([0.3]),
                                          velocity=np.array([], dtype=float), effort=np.array([], dtype=float))

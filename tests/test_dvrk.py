@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import struct
 import time
+from collections import Counter
 
 import pytest
 import zenoh.ext
@@ -23,11 +24,12 @@ from bridge_dvrk.ros import (
     Ros2Dds,
     Topic,
     dds_type_name,
+    distro_of_token,
     mangle,
     pose,
     qos_keyexpr,
 )
-from bridge_dvrk.scale_sink import ScaleSink
+from bridge_dvrk.scale_sink import Decision, ScaleSink
 from sims import keys
 from sims.codec import encode
 from sims.config import DvrkSettings, load_settings
@@ -63,7 +65,7 @@ def test_keys_and_hashes_match_rmw_zenoh_design_doc() -> None:
     assert cdr.type_hash("std_msgs/msg/String") == DOC_STRING_HASH
     assert Cdr("humble").type_hash(POSE) == HUMBLE_TYPE_HASH
     rmw = RmwZenoh(0, cdr)
-    chatter = Topic("/chatter", "std_msgs/msg/String", "scale")
+    chatter = Topic("/chatter", "std_msgs/msg/String", "twist")  # a volatile topic, as the doc's
     assert rmw.data_key(chatter) == f"0/chatter/std_msgs::msg::dds_::String_/{DOC_STRING_HASH}"
     cp = Topic("/MTML/measured_cp", POSE, "pose", "left", "leader")
     assert rmw.data_key(cp).startswith("0/MTML/measured_cp/geometry_msgs::msg::dds_::PoseStamped_/RIHS01_")
@@ -72,7 +74,7 @@ def test_keys_and_hashes_match_rmw_zenoh_design_doc() -> None:
     assert dds_type_name(JOY) == "sensor_msgs::msg::dds_::Joy_"
     assert mangle("/console/teleop/set_scale") == "%console%teleop%set_scale"
     rmw.check(cp, rmw.data_key(cp))
-    rmw.check(cp, "0/MTML/measured_cp/geometry_msgs::msg::dds_::PoseStamped_/TypeHashNotSupported")
+    RmwZenoh(0, Cdr("humble")).check(cp, "0/MTML/measured_cp/geometry_msgs::msg::dds_::PoseStamped_/TypeHashNotSupported")
     with pytest.raises(DecodeError) as err:
         rmw.check(cp, "0/MTML/measured_cp/std_msgs::msg::dds_::Float64_/RIHS01_x")
     assert err.value.reason == "type"
@@ -80,7 +82,7 @@ def test_keys_and_hashes_match_rmw_zenoh_design_doc() -> None:
 
 def test_tokens_match_rmw_zenoh_format() -> None:
     rmw = RmwZenoh(2, Cdr("jazzy"), node_name="listener")
-    chatter = Topic("/chatter", "std_msgs/msg/String", "scale")
+    chatter = Topic("/chatter", "std_msgs/msg/String", "twist")  # a volatile topic, as the doc's
     assert rmw.entity_token("aac3178e146ba6f1fc6e6a4085e77f21", 10, "MS", chatter) == DOC_LISTENER_SUB
     assert rmw.node_token("aac3178e146ba6f1fc6e6a4085e77f21") == "@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/0/NN/%/%/listener"
     assert qos_keyexpr(42) == "::,:,:,:,,"
@@ -91,8 +93,11 @@ def test_tokens_match_rmw_zenoh_format() -> None:
     subs = {e.topic: e for e in parsed if e.kind == "MS"}
     assert set(subs) == {t.name for t in topics.inputs}
     assert subs["/PSM2/measured_cp"].type == "geometry_msgs::msg::dds_::PoseStamped_"
-    assert [e.topic for e in parsed if e.kind == "MP"] == ["/console/teleop/set_scale"]
+    assert [e.topic for e in parsed if e.kind == "MP"] == ["/MTML_PSM2/set_scale", "/MTMR_PSM1/set_scale"]
     assert len({e.id for e in parsed if e.kind != "NN"}) == len(parsed) - 1, "entity ids are unique"
+    # latched topics are TRANSIENT_LOCAL subscriptions (rmw_qos_durability_policy_e 1), depth 1
+    assert subs["/console/clutch"].qos == ":1:,1:,:,:,," and subs["/MTML_PSM2/following"].qos == ":1:,1:,:,:,,"
+    assert subs["/MTML/measured_cp"].qos == "::,10:,:,:,,"
     humble = [parse_token(t) for t in RmwZenoh(3, Cdr("humble")).tokens("ab12", topics)]
     assert {e.hash for e in humble if e.kind != "NN"} == {HUMBLE_TYPE_HASH}
     assert {e.domain for e in humble} == {3}
@@ -127,10 +132,19 @@ def test_topics_from_settings() -> None:
     assert by[("pose", "right", "follower")] == "/PSM1/measured_cp"
     assert by[("following", "left", None)] == "/MTML_PSM2/following"
     assert by[("clutch", None, None)] == "/console/clutch"
-    assert by[("scale", None, None)] == "/console/teleop/scale"
-    assert [t.name for t in topics.set_scale] == ["/console/teleop/set_scale"]
-    pair = DvrkTopics.from_settings(DvrkSettings(per_pair_set_scale=True, left_psm="PSM3"))
+    assert by[("console_scale", None, None)] == "/console/teleop/scale"
+    assert by[("scale", "left", None)] == "/MTML_PSM2/scale" and by[("scale", "right", None)] == "/MTMR_PSM1/scale"
+    # each PSM teleop's own set_scale by default: the console's would rescale the camera teleop too
+    assert [(t.name, t.arm) for t in topics.set_scale] == [("/MTML_PSM2/set_scale", "left"), ("/MTMR_PSM1/set_scale", "right")]
+    pair = DvrkTopics.from_settings(DvrkSettings(left_psm="PSM3"))
     assert [t.name for t in pair.set_scale] == ["/MTML_PSM3/set_scale", "/MTMR_PSM1/set_scale"]
+    console = DvrkTopics.from_settings(DvrkSettings(set_scale_target="console", console="console1"))
+    assert [(t.name, t.arm) for t in console.set_scale] == [("/console1/teleop/set_scale", None)]
+    named = {t.role: t.name for t in console.inputs if t.arm is None}
+    assert named == {"clutch": "/console1/clutch", "console_scale": "/console1/teleop/scale"}
+    latched = {t.name for t in topics.inputs if t.latched}
+    assert latched == {"/console/clutch", "/console/teleop/scale", "/MTML_PSM2/following", "/MTMR_PSM1/following",
+                       "/MTML_PSM2/scale", "/MTMR_PSM1/scale"}
 
 
 def test_cdr_pose_to_rotation_and_tool_axis() -> None:
@@ -173,6 +187,18 @@ def test_reader_rejects_bad_payloads_with_a_reason() -> None:
         with pytest.raises(DecodeError) as err:
             reader.read(topic, reader.scheme.data_key(topic), payload)
         assert err.value.reason == reason, (payload, err.value)
+    # dVRK 2.4 marks invalid data (arm off, faulted, not homed) with a zero header stamp
+    msg = T[POSE](header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id=""),
+                  pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=0.1, y=0.0, z=0.0),
+                                                   orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
+    with pytest.raises(DecodeError) as err:
+        reader.read(cp, "MTML/measured_cp", bytes(fake.ts.serialize_cdr(msg, POSE)))
+    assert err.value.reason == "invalid"
+    msg.header.stamp.nanosec = 5
+    (position, _), stamp = reader.read(cp, "MTML/measured_cp", bytes(fake.ts.serialize_cdr(msg, POSE)))
+    assert position == (0.1, 0.0, 0.0) and stamp == 5
+    flag_topic = Topic("/MTML_PSM2/following", "std_msgs/msg/Bool", "following", "left")
+    assert reader.read(flag_topic, "MTML_PSM2/following", fake.cdr("std_msgs/msg/Bool", data=True)) == (True, None)
 
 
 def test_dvrk_settings_errors_name_the_setting() -> None:
@@ -185,6 +211,11 @@ def test_dvrk_settings_errors_name_the_setting() -> None:
         ({"ros_distro": "noetic"}, "dvrk.ros_distro"),
         ({"ros2dds_namespace": "dvrk1"}, "dvrk.ros2dds_namespace"),
         ({"right_psm": "PSM2"}, "different MTMs and PSMs"),
+        ({"console": "console 1"}, "dvrk.console"),
+        ({"clutch_topic": "/{arm}/clutch"}, "dvrk.clutch_topic"),
+        ({"endpoint": "192.168.10.2:7447"}, "dvrk.endpoint"),
+        ({"zenoh_mode": "router"}, "dvrk.zenoh_mode"),
+        ({"scale_rule": "per_arm", "set_scale_target": "console"}, "per_arm"),
     ):
         with pytest.raises(ConfigError, match=None) as err:
             load_settings(dvrk=dvrk)
@@ -216,9 +247,12 @@ def test_assembler_frames_velocity_and_staleness() -> None:
     assert tool_z(f.right.leader.rotation) == (0, 0, 1)
     assert f.left.leader.velocity == (0.01, 0.02, 0.03)
     assert f.left.follower.velocity is None and f.right.leader.velocity is None
-    assert not f.clutch and f.left.following and f.right.following
+    # the teleop starts not following, and the console says so only on change: false until told
+    assert not f.clutch and not f.left.following and not f.right.following and a.following_known == set()
     a.clutch_pressed(True)
+    a.following("left", True)
     a.following("right", False)
+    assert a.following_known == {"left", "right"} and a.is_following("left") and not a.is_following("right")
     f = a.frame(4, 124, 10.19)
     assert f.clutch and f.left.following and not f.right.following and not f.stale
     # 0.21 s after the poses: stale, still published; the old twist is no velocity
@@ -271,6 +305,79 @@ def test_scale_sink_readback_mismatch() -> None:
     assert sink.mismatch(1.8) is True
 
 
+def test_scale_sink_holds_until_following() -> None:
+    sink = ScaleSink(msf_min=0.2, msf_max=0.4)
+    assert sink.step(0.3, 0.0, clutch=False, stale=False, following=False) == Decision(None, "following")
+    assert sink.last_sent is None  # nothing went out: the first send when it follows is immediate
+    assert sink.step(0.3, 0.01, clutch=False, stale=False, following=True) == Decision(0.3, "sent")
+    assert sink.step(0.4, 0.5, clutch=False, stale=True, following=False).reason == "stale"  # stale first
+
+
+def test_scale_rule_max_or_per_arm() -> None:
+    from bridge_dvrk.service import ScaleInput
+
+    s = ScaleInput(load_settings())
+    s.on_scale(Scale(header=Header(seq=1, stamp_ns=1), msf=0.35, msf_left=0.35, msf_right=0.9))
+    assert (s.msf, s.msf_left, s.msf_right) == (0.35, 0.35, 0.4)  # bounded on the way in
+    assert s.for_arm("right", "max") == 0.35 and s.for_arm(None, "per_arm") == 0.35
+    assert s.for_arm("right", "per_arm") == 0.4 and s.for_arm("left", "per_arm") == 0.35
+
+
+def test_distro_from_the_robots_keys() -> None:
+    jazzy = f"@ros2_lv/0/ab/0/3/MP/%/%/dvrk_system/%console%clutch/sensor_msgs::msg::dds_::Joy_/{Cdr('jazzy').type_hash(JOY)}/::,10:,:,:,,"
+    humble = f"@ros2_lv/0/ab/0/3/MS/%/%/dvrk_system/%PSM1%set_scale/std_msgs::msg::dds_::Float64_/{HUMBLE_TYPE_HASH}/::,10:,:,:,,"
+    assert distro_of_token(jazzy, 0) == "jazzy" and distro_of_token(humble, 0) == "humble"
+    assert distro_of_token(jazzy, 1) is None, "another ROS domain's graph"
+    assert distro_of_token("@ros2_lv/0/ab/0/0/NN/%/%/dvrk_system", 0) is None, "a node token has no type"
+    # a data key's hash chunk must be this distro's: Humble bytes on a Jazzy bridge are counted
+    rmw = RmwZenoh(0, Cdr("jazzy"))
+    cp = Topic("/MTML/measured_cp", POSE, "pose", "left", "leader")
+    with pytest.raises(DecodeError) as err:
+        rmw.check(cp, f"0/MTML/measured_cp/geometry_msgs::msg::dds_::PoseStamped_/{HUMBLE_TYPE_HASH}")
+    assert err.value.reason == "type_hash"
+
+
+def test_ros_domain_id_from_the_environment(monkeypatch) -> None:  # noqa: ANN001
+    monkeypatch.setenv("ROS_DOMAIN_ID", "42")
+    assert load_settings().dvrk.domain_id == 42
+    assert load_settings(dvrk={"domain_id": 3}).dvrk.domain_id == 3  # a setting wins
+    monkeypatch.setenv("ROS_DOMAIN_ID", "lab")
+    with pytest.raises(ConfigError, match="ROS_DOMAIN_ID"):
+        load_settings()
+    monkeypatch.delenv("ROS_DOMAIN_ID")
+    assert load_settings().dvrk.domain_id == 0
+
+
+def test_diagnose_says_what_the_bridge_waits_for() -> None:
+    from bridge_dvrk.robot import LinkState, diagnose
+
+    s = LinkState(source="rmw_zenoh", endpoint="tcp/10.0.0.2:7447", mode="client", domain_id=0,
+                  connect_error="Unable to connect to any of [tcp/10.0.0.2:7447]!",
+                  streams=("/MTML/measured_cp", "/PSM2/measured_cp"), latched=("/MTML_PSM2/following",))
+    assert diagnose(s) == ["no router reached at tcp/10.0.0.2:7447 (client): Unable to connect to any of "
+                           "[tcp/10.0.0.2:7447]!"]
+    s.session_open, s.linked = True, True
+    assert diagnose(s) == ["no robot node seen on ROS domain 0 (is the dVRK running, ROS_DOMAIN_ID right?)",
+                           "ROS distro unknown: waiting for the robot's graph (or set dvrk.ros_distro)"]
+    s.mode = "peer"
+    assert "dvrk.zenoh_mode = client" in diagnose(s)[0]
+    s.mode, s.robot_nodes, s.distro = "client", 1, "jazzy"
+    s.received["/MTML/measured_cp"] = 5
+    s.dropped["/MTML/measured_cp"] = Counter(invalid=5)
+    s.not_following, s.msf_stale = ("MTML_PSM2",), True
+    assert diagnose(s) == [
+        "invalid data on /MTML/measured_cp (zero stamps: arm off, faulted or not homed?)",
+        "no data on /PSM2/measured_cp",
+        "no state yet on /MTML_PSM2/following",
+        "MTML_PSM2 not following: no set_scale sent to it",
+        "no fresh MSF from the arbiter",
+    ]
+    s.received.update({"/PSM2/measured_cp": 1, "/MTML_PSM2/following": 1})
+    s.dropped.clear()
+    s.not_following, s.msf_stale = (), False
+    assert diagnose(s) == []
+
+
 # -- the bridge process against a fake dVRK -------------------------------------------------------
 
 POSES = {  # arm: (position, quaternion, expected rotation)
@@ -316,6 +423,12 @@ def _robot_tick(fake: FakeDvrk, clutch: bool = False) -> None:
     fake.clutch(clutch)
 
 
+def _robot(bus) -> list[str]:  # noqa: ANN001
+    """The fake dVRK is a peer on the test's loopback bus: the bridge's robot session
+    joins it as a peer (robot_pc.py has the real robot PC, reached as a client)."""
+    return ["--robot", bus.endpoint, "--set", "dvrk.zenoh_mode=peer"]
+
+
 def _config(tmp_path, **dvrk) -> str:  # noqa: ANN001
     lines = ["[dvrk]"] + [f"{k} = {v!r}".replace("'", '"') for k, v in dvrk.items()]
     path = tmp_path / "dvrk.toml"
@@ -340,7 +453,7 @@ def _check_frame(f: KinematicsFrame) -> None:
 def test_rmw_zenoh_tokens_frames_stale_and_bad_input(bus) -> None:
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
-        bridge = bus.start("run", "bridge", "--source", "rmw_zenoh")
+        bridge = bus.start("run", "bridge", "--source", "rmw_zenoh", *_robot(bus))
         with FakeDvrk(bus.endpoint) as fake:
             topics = DvrkTopics.from_settings(DvrkSettings())
             assert watch.wait_for(lambda: len(fake.entities("MS")) >= len(topics.inputs), 20), fake.entities()
@@ -352,7 +465,7 @@ def test_rmw_zenoh_tokens_frames_stale_and_bad_input(bus) -> None:
             assert subs["/MTML/measured_cp"].hash == fake.type_hash(POSE)
             assert subs["/console/clutch"].type == "sensor_msgs::msg::dds_::Joy_"
             assert [e.node for e in mine if e.kind == "NN"] == ["sims_bridge"]
-            assert [e.topic for e in fake.entities("MP")] == ["/console/teleop/set_scale"]
+            assert sorted(e.topic for e in fake.entities("MP")) == ["/MTML_PSM2/set_scale", "/MTMR_PSM1/set_scale"]
             assert len({e.zid for e in mine}) == 1
 
             # the robot publishes (only because the bridge subscribes): frames are fresh and right
@@ -394,23 +507,35 @@ def test_rmw_zenoh_tokens_frames_stale_and_bad_input(bus) -> None:
 def test_rmw_zenoh_set_scale_deadband_rate_bounds_holds_readback(bus, tmp_path) -> None:
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
-        bus.start("run", "bridge", "--source", "rmw_zenoh", "--config", _config(tmp_path, readback_settle_s=0.3))
+        bus.start("run", "bridge", "--source", "rmw_zenoh", *_robot(bus),
+                  "--config", _config(tmp_path, readback_settle_s=0.3, set_scale_target="console"))
         with FakeDvrk(bus.endpoint) as fake:
             assert watch.wait_for(lambda: fake.has_subscriber("/console/clutch", JOY) and watch.stats, 20)
+            # not following (the teleop's start): the arbiter's MSF is not sent
+            for _ in range(12):
+                watch.arbiter(0.3)
+                watch.serve(1 / 60)
+            assert fake.values() == [] and watch.wait_for(lambda: watch.stats.extra.get("held_following", 0) > 0, 3)
+            fake.following("MTML", "PSM2", True)
             fake.clutch(False)
+            for _ in range(12):
+                watch.arbiter(0.3)
+                watch.serve(1 / 60)
+            assert fake.values() == [0.3]  # sent as soon as the teleop follows
+            watch.serve(0.1)
             period = 1 / 60
             # a ramp past msf_max: 0.25 -> 0.55 in 0.6 s, 0.0083 a tick (more than the deadband)
             for k in range(36):
                 watch.arbiter(0.25 + 0.3 * k / 35)
                 watch.serve(period)
             watch.serve(0.15)
-            ramp = list(fake.set_scales)
+            ramp = list(fake.set_scales)[1:]
             assert 3 <= len(ramp) <= 8, [s.value for s in ramp]  # 0.6 s at most 10 Hz
             gaps = [b.attachment[1] - a.attachment[1] for a, b in zip(ramp, ramp[1:])]
             assert min(gaps) >= 0.095e9, gaps  # never faster than set_scale_rate_hz
             assert all(0.2 <= s.value <= 0.4 for s in ramp)
             assert ramp[-1].value == 0.4  # clamped to msf_max, reached exactly
-            assert [s.attachment[0] for s in ramp] == list(range(1, len(ramp) + 1))
+            assert [s.attachment[0] for s in ramp] == list(range(2, len(ramp) + 2))
             assert len({s.attachment[2] for s in ramp}) == 1  # one publisher GID
             assert all(abs(s.attachment[1] - time.time_ns()) < 5e9 for s in ramp)
             assert {s.key for s in ramp} == {fake.key("/console/teleop/set_scale", FLOAT64)}
@@ -420,7 +545,7 @@ def test_rmw_zenoh_set_scale_deadband_rate_bounds_holds_readback(bus, tmp_path) 
                 watch.arbiter(0.3 if k < 12 else 0.3 + 0.004 * (-1) ** k)
                 watch.serve(period)
             values = fake.values()
-            assert values[len(ramp):] == [0.3], values  # one move to 0.3, then quiet
+            assert values[len(ramp) + 1:] == [0.3], values  # one move to 0.3, then quiet
 
             # clutch pressed: hold; released: sent at once
             fake.clutch(True)
@@ -446,7 +571,7 @@ def test_rmw_zenoh_set_scale_deadband_rate_bounds_holds_readback(bus, tmp_path) 
                 watch.serve(period)
             assert watch.wait_for(lambda: watch.stats.extra.get("scale_mismatch") == 1, 3), watch.stats.extra
             assert watch.stats.extra["scale_mismatches"] >= 1
-            assert watch.stats.extra["scale_readback"] == 0.25
+            assert watch.stats.extra["scale_readback_left"] == 0.25 == watch.stats.extra["scale_readback_right"]
 
             # the arbiter goes away: the bridge stops sending (the robot keeps its scale)
             n = len(fake.set_scales)
@@ -463,7 +588,7 @@ def test_rmw_zenoh_set_scale_deadband_rate_bounds_holds_readback(bus, tmp_path) 
 def test_ros2dds_frames_set_scale_and_wrong_type(bus, tmp_path) -> None:
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
-        bus.start("run", "bridge", "--source", "ros2dds", "--config", _config(tmp_path, ros2dds_namespace="/dvrk1"))
+        bus.start("run", "bridge", "--source", "ros2dds", *_robot(bus), "--config", _config(tmp_path, ros2dds_namespace="/dvrk1"))
         with FakeDvrk(bus.endpoint, scheme="ros2dds", namespace="/dvrk1") as fake:
             assert watch.wait_for(lambda: watch.stats is not None, 20)
             watch.serve(0.2)  # the bridge's subscriptions reach the fake's session
@@ -489,7 +614,8 @@ def test_ros2dds_frames_set_scale_and_wrong_type(bus, tmp_path) -> None:
                 watch.serve(1 / 60)
             assert watch.wait_for(lambda: fake.values() == [0.33], 2), fake.values()
             s = fake.set_scales[0]
-            assert s.key == "dvrk1/console/teleop/set_scale" and s.attachment is None
+            # the following teleop's own set_scale; MTMR_PSM1 is not following: nothing for it
+            assert s.key == "dvrk1/MTML_PSM2/set_scale" and s.attachment is None
             fake.clutch(True)
             watch.serve(0.05)
             for _ in range(12):

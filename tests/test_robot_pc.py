@@ -1,0 +1,239 @@
+"""SIMS against a dVRK robot PC as it is really set up (tests/robot_pc.py): rmw_zenohd's
+router, the robot's nodes as localhost-only peers, dVRK 2.4's zero stamps and latched
+events, in network namespaces (one per host). Each test first shows that the emulator
+reproduces a real failure, then that the documented command works."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.test_multihost import can_netns, sh
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parent.parent
+PY = sys.executable
+ROBOT_PC = [PY, "-m", "tests.robot_pc"]
+SIMS = [PY, "-m", "sims"]
+
+OBSERVE = """
+import json, sys, time
+from sims import keys
+from sims.config import load_settings
+from sims.messages import KinematicsFrame, Scale, Stats
+from sims.runtime import Node
+s = load_settings()  # the defaults, as a user on the console PC has them
+frames, scales, bridge = [], [], {}
+with Node(s, "observer", "robot-pc") as node:
+    node.subscribe(keys.kinematics(node.ns), KinematicsFrame, frames.append)
+    node.subscribe(keys.msf(node.ns), Scale, scales.append)
+    node.subscribe(keys.stats_all(node.ns), Stats, lambda st: st.service == "bridge" and bridge.update(st.extra))
+    for line in sys.stdin:  # a command a line: 'wait SECONDS', answered with what was seen since
+        frames.clear(); scales.clear()
+        node.serve_until(time.time_ns() + float(line.split()[1]) * 1e9)
+        print(json.dumps({"frames": len(frames), "stale": sum(f.stale for f in frames),
+                          "following": [f.left.following for f in frames[-1:]],
+                          "msf": [x.msf for x in scales], "failsafe": [x.failsafe for x in scales[-1:]],
+                          "bridge": bridge}), flush=True)
+"""
+
+
+class Host:
+    """One network namespace: a host with its own loopback (and ports)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *argv: str, stdin: bool = False, log: Path | None = None) -> subprocess.Popen:
+        out = open(log, "wb") if log is not None else subprocess.PIPE
+        p = subprocess.Popen(["ip", "netns", "exec", self.name, *argv], cwd=REPO, stdout=out,
+                             stderr=subprocess.STDOUT if log is not None else subprocess.PIPE,
+                             stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"}, text=log is None)
+        p.log = log  # type: ignore[attr-defined]
+        self.procs.append(p)
+        return p
+
+    def stop(self, p: subprocess.Popen) -> None:
+        if p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def stop_all(self) -> None:
+        for p in reversed(self.procs):
+            self.stop(p)
+
+
+class Robot:
+    """The dvrk process of the emulator: commands in, its state out."""
+
+    def __init__(self, p: subprocess.Popen) -> None:
+        self.p = p
+        line = p.stdout.readline()
+        assert json.loads(line) == {"ready": True}, line + p.stderr.read() if p.poll() is not None else line
+
+    def ask(self, *cmd: str) -> dict:
+        self.p.stdin.write(" ".join(cmd) + "\n")
+        self.p.stdin.flush()
+        return json.loads(self.p.stdout.readline())
+
+
+class Observer:
+    def __init__(self, p: subprocess.Popen) -> None:
+        self.p = p
+
+    def watch(self, seconds: float) -> dict:
+        self.p.stdin.write(f"wait {seconds}\n")
+        self.p.stdin.flush()
+        line = self.p.stdout.readline()
+        assert line, self.p.stderr.read()
+        return json.loads(line)
+
+
+@pytest.fixture
+def hosts(tmp_path):
+    """robot-<tag> (the robot PC, 10.212.x.1) and console-<tag> (10.212.x.2), one link."""
+    if not can_netns():
+        pytest.skip("needs root and `ip netns` (network namespaces) to build the test hosts")
+    tag = secrets.token_hex(2)
+    net = int(tag, 16) % 250 + 1
+    names = {"robot": f"sims-robot-{tag}", "console": f"sims-console-{tag}"}
+    made: list[Host] = []
+    try:
+        for ns in names.values():
+            sh("ip", "netns", "add", ns)
+            sh("ip", "-n", ns, "link", "set", "lo", "up")
+        a, b = f"rr{tag}", f"rc{tag}"
+        sh("ip", "link", "add", a, "type", "veth", "peer", "name", b)
+        for dev, host, ip in ((a, "robot", f"10.212.{net}.1"), (b, "console", f"10.212.{net}.2")):
+            sh("ip", "link", "set", dev, "netns", names[host])
+            sh("ip", "-n", names[host], "addr", "add", f"{ip}/24", "dev", dev)
+            sh("ip", "-n", names[host], "link", "set", dev, "up")
+        made = [Host(names["robot"]), Host(names["console"])]
+        yield made[0], made[1], f"10.212.{net}.1"
+    finally:
+        for h in made:
+            h.stop_all()
+        for ns in names.values():
+            pids = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True).stdout.split()
+            for pid in pids:
+                subprocess.run(["kill", "-9", pid], capture_output=True)
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def _until(cond, timeout: float, step: float = 0.2) -> bool:  # noqa: ANN001
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+def test_console_pc_drives_the_robot_pc(hosts, tmp_path) -> None:
+    robot_host, console, robot_ip = hosts
+    robot_host.start(*ROBOT_PC, "router")
+    time.sleep(0.5)
+    robot = Robot(robot_host.start(*ROBOT_PC, "dvrk", stdin=True))
+    # the surgeon is already operating when SIMS starts: following went true before,
+    # and the robot will not say it again (latched, published on change only)
+    robot.ask("following", "MTML_PSM2", "1")
+    robot.ask("following", "MTMR_PSM1", "1")
+    observer = Observer(console.start(PY, "-c", OBSERVE, stdin=True))
+
+    # the real failure first: a Zenoh peer reaches the router but never the robot's nodes
+    peer = console.start(*SIMS, "run", "bridge", "--source", "rmw_zenoh", "--robot", f"tcp/{robot_ip}:7447",
+                         "--set", "dvrk.zenoh_mode=peer", log=tmp_path / "peer.log")
+    seen = observer.watch(4.0)
+    assert seen["frames"] == 0, seen
+    assert "no robot node seen" in seen["bridge"].get("waiting", ""), seen["bridge"]
+    assert robot.ask("state")["subscribed"] == [], "the robot's graph never sees a peer's subscriptions"
+    console.stop(peer)
+
+    # the documented command, nothing else changed
+    up = console.start(*SIMS, "up", "--source", "rmw_zenoh", "--robot", f"tcp/{robot_ip}:7447",
+                       log=tmp_path / "up.log")
+    assert _until(lambda: observer.watch(1.0)["frames"] > 50, 30), (tmp_path / "up.log").read_text()
+    echo = console.start(*SIMS, "topics", "echo", "kinematics", "--count", "3", "--duration", "10")
+    out, err = echo.communicate(timeout=20)
+    lines = [json.loads(x) for x in out.splitlines()]
+    assert len(lines) == 3 and not any(f["stale"] for f in lines), err
+    assert lines[-1]["left"]["following"] and lines[-1]["right"]["following"]
+
+    # the left hand transports: the MSF rises, and reaches each PSM teleop's own set_scale
+    def risen() -> bool:
+        return max(observer.watch(0.5)["msf"], default=0) > 0.3
+
+    assert _until(risen, 20)
+    state = robot.ask("state")
+    assert state["rejected"] == [], "every set_scale carried rmw_zenoh's attachment and the exact key"
+    sent = state["set_scales"]
+    assert set(sent) == {"/MTML_PSM2/set_scale", "/MTMR_PSM1/set_scale"}, sent  # not the console's
+    assert max(sent["/MTML_PSM2/set_scale"]) > 0.3 and all(0.2 <= v <= 0.4 for v in sent["/MTML_PSM2/set_scale"])
+    assert state["scales"]["MTMR_MTML_ECM"] == 1.0, "the camera teleop is never rescaled"
+    bridge = observer.watch(1.2)["bridge"]
+    assert bridge["ros_distro"] == "jazzy" and bridge["robot_nodes"] >= 1 and bridge["robot_linked"] == 1
+    assert abs(bridge["scale_readback_left"] - bridge["set_scale_left"]) < 1e-9  # the teleop's own scale read back
+
+    # dVRK 2.4 goes on publishing a faulted arm, with zero stamps: SIMS fails safe
+    robot.ask("invalid", "PSM2", "1")
+    assert _until(lambda: (w := observer.watch(0.5))["stale"] == w["frames"] > 0, 5)
+    assert _until(lambda: observer.watch(0.5)["failsafe"] == [True], 5)
+    assert _until(lambda: (m := observer.watch(0.5)["msf"]) and max(m) == 0.2, 5), "ramped down to msf_min"
+    assert _until(lambda: robot.ask("state")["set_scales"]["/MTML_PSM2/set_scale"][-1] == 0.2, 3)
+    bridge = observer.watch(1.2)["bridge"]
+    assert "invalid data on /PSM2/measured_cp" in bridge["waiting"], bridge
+    robot.ask("invalid", "PSM2", "0")
+    assert _until(lambda: (w := observer.watch(0.5))["frames"] > 0 and w["stale"] == 0, 5)
+
+    # following false (the surgeon lets go): nothing more is sent to that teleop
+    robot.ask("following", "MTML_PSM2", "0")
+    time.sleep(0.5)
+    n = len(robot.ask("state")["set_scales"]["/MTML_PSM2/set_scale"])
+    observer.watch(1.5)
+    assert len(robot.ask("state")["set_scales"]["/MTML_PSM2/set_scale"]) == n
+    console.stop(up)
+    assert "Traceback" not in (tmp_path / "up.log").read_text()
+
+
+def test_sims_and_rmw_zenohd_start_in_either_order_on_one_host(hosts, tmp_path) -> None:
+    robot_pc, _, _ = hosts
+    # the real failure first: a process that holds 7447 makes rmw_zenohd exit
+    holder = robot_pc.start(*SIMS, "router", "--listen", "tcp/127.0.0.1:7447", log=tmp_path / "holder.log")
+    time.sleep(1.0)
+    blocked = robot_pc.start(*ROBOT_PC, "router")
+    assert blocked.wait(timeout=15) != 0
+    robot_pc.stop(holder)
+
+    # SIMS first, on its defaults: its bus keeps off 7447, the bridge waits for the router
+    up = robot_pc.start(*SIMS, "up", "--source", "rmw_zenoh", log=tmp_path / "up.log")
+    observer = Observer(robot_pc.start(PY, "-c", OBSERVE, stdin=True))
+    assert _until(lambda: "no router reached at tcp/127.0.0.1:7447" in observer.watch(1.0)["bridge"].get("waiting", ""),
+                  20)
+    router = robot_pc.start(*ROBOT_PC, "router")
+    robot = Robot(robot_pc.start(*ROBOT_PC, "dvrk", stdin=True))
+    robot.ask("following", "MTML_PSM2", "1")
+    assert _until(lambda: observer.watch(1.0)["frames"] > 50, 20), (tmp_path / "up.log").read_text()
+    assert router.poll() is None, "rmw_zenohd bound its port and runs"
+    assert _until(lambda: "/MTML_PSM2/set_scale" in robot.ask("state")["set_scales"], 10)
+    assert "/MTMR_PSM1/set_scale" not in robot.ask("state")["set_scales"], "that teleop is not following"
+
+    # and the other order: the router and the robot first, SIMS started again
+    robot_pc.stop(up)
+    time.sleep(0.5)
+    up = robot_pc.start(*SIMS, "up", "--source", "rmw_zenoh", log=tmp_path / "up2.log")
+    assert _until(lambda: observer.watch(1.0)["frames"] > 50, 20), (tmp_path / "up2.log").read_text()
+    assert router.poll() is None
