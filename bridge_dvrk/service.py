@@ -14,7 +14,7 @@ import logging
 import queue
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -44,14 +44,25 @@ ROS_SOURCES = ("rmw_zenoh", "ros2dds")
 
 
 class ScaleInput:
-    """The latest MSF from the arbiter, bounded; stale after the timeout."""
+    """The latest MSF from the arbiter, bounded; stale after the timeout.
 
-    def __init__(self, settings: Settings) -> None:
+    Only a scale computed from this bridge's own frames is applied: one whose header
+    names another source (a second pipeline's arbiter in the namespace) is dropped and
+    counted (``foreign_source``). An empty source (an arbiter failing safe before its
+    first intent, or a tool) is accepted."""
+
+    def __init__(self, settings: Settings, source: str = "", drop: Callable[[str], None] | None = None) -> None:
         self.settings = settings
         self.msf = self.msf_left = self.msf_right = settings.msf_start
         self.seen_ns: int | None = None
+        self.source = source  # this bridge's identity
+        self._drop = drop
 
     def on_scale(self, scale: Scale) -> None:
+        if self.source and scale.header.source not in ("", self.source):
+            if self._drop is not None:
+                self._drop("foreign_source")
+            return
         s = self.settings
         bound = lambda v: min(max(v, s.msf_min), s.msf_max)  # noqa: E731
         self.msf, self.msf_left, self.msf_right = bound(scale.msf), bound(scale.msf_left), bound(scale.msf_right)
@@ -99,10 +110,10 @@ def main(
     if source in ROS_SOURCES:
         _ros_main(settings, source, duration_s, composition)
         return
-    scale = ScaleInput(settings)
     recorded = read_frames(input_path) if source == "replay" else None  # a bad file fails before going live
     with Node(settings, "bridge", instance_name(source), composition) as node:
         source_id = node.extra["source"] = new_source_id(source)
+        scale = ScaleInput(settings, source_id, node.drop)
         node.subscribe(keys.msf(node.ns), Scale, scale.on_scale)
         pub = node.publisher(keys.kinematics(node.ns))
         if recorded is not None:
@@ -204,7 +215,6 @@ def _ros_main(settings: Settings, source: str, duration_s: float | None, composi
     sinks = {t.arm: ScaleSink(settings.msf_min, settings.msf_max, d.deadband, d.set_scale_rate_hz,
                               d.scale_tolerance, d.readback_settle_s) for t in topics.set_scale}
     pairs = {"left": f"{d.left_mtm}_{d.left_psm}", "right": f"{d.right_mtm}_{d.right_psm}"}
-    scale = ScaleInput(settings)
     inbox: Inbox = queue.Queue(maxsize=settings.queue_size)
     with Node(settings, "bridge", instance_name(source), composition) as node, contextlib.ExitStack() as held:
 
@@ -216,9 +226,10 @@ def _ros_main(settings: Settings, source: str, duration_s: float | None, composi
 
         link = held.enter_context(RobotLink(d, source, topics, to_inbox))
         inputs = RosInputs(settings, link, assembler, sinks, node)
+        source_id = node.extra["source"] = new_source_id(source)
+        scale = ScaleInput(settings, source_id, node.drop)
         node.subscribe(keys.msf(node.ns), Scale, scale.on_scale)
         frames = node.publisher(keys.kinematics(node.ns))
-        source_id = node.extra["source"] = new_source_id(source)
         held_by: Counter[str] = Counter()
         seq = sent = stale_frames = mismatches = 0
         mismatch: dict[str | None, bool | None] = dict.fromkeys(sinks)

@@ -323,6 +323,19 @@ def test_scale_rule_max_or_per_arm() -> None:
     assert s.for_arm("right", "per_arm") == 0.4 and s.for_arm("left", "per_arm") == 0.35
 
 
+def test_a_scale_from_another_pipelines_frames_is_not_applied() -> None:
+    from bridge_dvrk.service import ScaleInput
+
+    dropped: list[str] = []
+    s = ScaleInput(load_settings(), "rmw_zenoh-pc-1-aa", dropped.append)
+    other = Scale(header=Header(seq=1, stamp_ns=1, source="replay-pc-2-bb"), msf=0.4, msf_left=0.4, msf_right=0.4)
+    s.on_scale(other)
+    assert s.seen_ns is None and s.msf == 0.2 and dropped == ["foreign_source"]
+    for source in ("rmw_zenoh-pc-1-aa", ""):  # its own frames' scale, or a fail-safe before any intent
+        s.on_scale(Scale(header=Header(seq=2, stamp_ns=2, source=source), msf=0.3, msf_left=0.3, msf_right=0.3))
+        assert s.msf == 0.3 and s.seen_ns is not None
+
+
 def test_distro_from_the_robots_keys() -> None:
     jazzy = f"@ros2_lv/0/ab/0/3/MP/%/%/dvrk_system/%console%clutch/sensor_msgs::msg::dds_::Joy_/{Cdr('jazzy').type_hash(JOY)}/::,10:,:,:,,"
     humble = f"@ros2_lv/0/ab/0/3/MS/%/%/dvrk_system/%PSM1%set_scale/std_msgs::msg::dds_::Float64_/{HUMBLE_TYPE_HASH}/::,10:,:,:,,"
