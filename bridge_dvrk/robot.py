@@ -197,7 +197,9 @@ class RobotLink:
             try:
                 session = zenoh.open(self._config)
             except Exception as exc:  # ZError: no router answered; try again
-                self.state.connect_error = str(exc).split(" at ")[0].strip()
+                why = str(exc).split(" at /")[0].strip()  # Zenoh appends its source location
+                # "Unable to connect to any of [...]" says no more than the endpoint named already
+                self.state.connect_error = None if why.startswith("Unable to connect") else why
                 self._stop.wait(0.2)
                 continue
             if self._stop.is_set():

@@ -29,7 +29,7 @@ from sims.runtime import Node, install_signal_handlers, instance_name
 
 # what a row shows of a service's stats extras, in this order
 SHOWN_EXTRA = ("arm", "impl", "label", "confidence", "msf", "msf_left", "msf_right", "failsafe", "seq",
-               "written", "estimator", "model_version", "queued")
+               "written", "estimator", "model_version", "queued", "waiting")
 
 
 @dataclass
@@ -94,7 +94,10 @@ class View:
             t.add_column(col, justify=just, no_wrap=not loose, min_width=None if loose else len(col),
                          overflow="fold" if wide else "ellipsis")
         names = sorted(self.rows, key=lambda n: (_order(self.rows[n].service), n))
-        room = None if wide or height is None else max(3, height - 10)
+        # what a bridge waits for (no router, no robot node, no data on a topic, ...)
+        waits = [str(r.stats.extra["waiting"]) for r in self.rows.values()
+                 if r.service == "bridge" and r.alive and r.stats is not None and r.stats.extra.get("waiting")]
+        room = None if wide or height is None else max(3, height - 10 - 2 * bool(waits))
         shown = names if room is None or len(names) <= room else names[:room - 1]
         for name in shown:
             r = self.rows[name]
@@ -124,6 +127,9 @@ class View:
         driven = (f"MSF driven by estimator {self.driving}" if self.driving is not None
                   else f"estimator {self.impl}: the setting, no arbiter stats yet")
         line = Text("  ".join(arms) + f"\napplied MSF {applied}  ({driven})")
+        if waits:
+            shown_waits = waits[0] if wide else "; ".join(waits[0].split("; ")[:2])
+            line.append(f"\nbridge waits for: {shown_waits}", style="yellow")
         legend = Text("in/s, out/s: rates; drops: totals since start; p99: step time, µs"
                       + ("" if wide else "; --wide: all"), style="dim")
         return Group(t, line, legend)

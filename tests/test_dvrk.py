@@ -365,10 +365,9 @@ def test_diagnose_says_what_the_bridge_waits_for() -> None:
     from bridge_dvrk.robot import LinkState, diagnose
 
     s = LinkState(source="rmw_zenoh", endpoint="tcp/10.0.0.2:7447", mode="client", domain_id=0,
-                  connect_error="Unable to connect to any of [tcp/10.0.0.2:7447]!",
+                  connect_error="TLS: unknown CA",
                   streams=("/MTML/measured_cp", "/PSM2/measured_cp"), latched=("/MTML_PSM2/following",))
-    assert diagnose(s) == ["no router reached at tcp/10.0.0.2:7447 (client): Unable to connect to any of "
-                           "[tcp/10.0.0.2:7447]!"]
+    assert diagnose(s) == ["no router reached at tcp/10.0.0.2:7447 (client): TLS: unknown CA"]
     s.session_open, s.linked = True, True
     assert diagnose(s) == ["no robot node seen on ROS domain 0 (is the dVRK running, ROS_DOMAIN_ID right?)",
                            "ROS distro unknown: waiting for the robot's graph (or set dvrk.ros_distro)"]

@@ -68,3 +68,16 @@ def test_wide_view_has_every_column_and_row() -> None:
     for name in ("received (total)", "dropped (total, by reason)", "queue_full=12345", "step p50 µs",
                  "model_version=12", instance_name("left-fcm"), "tool-29"):
         assert name in text, name
+
+
+def test_compact_view_says_what_the_bridge_waits_for() -> None:
+    view = view_of(n_extra=30)
+    waiting = ("no data on /PSM2/measured_cp; MTML_PSM2 not following: no set_scale sent to it; "
+               "no fresh MSF from the arbiter")
+    bridge = next(r for r in view.rows.values() if r.service == "bridge")
+    bridge.stats = bridge.stats.model_copy(update={"extra": {**bridge.stats.extra, "waiting": waiting}})
+    lines = shown(view, 80, 24)
+    assert len(lines) <= 24 and max(map(len, lines)) <= 80, "\n".join(lines)
+    text = " ".join(" ".join(lines).split())
+    assert "bridge waits for: no data on /PSM2/measured_cp; MTML_PSM2 not following" in text, text
+    assert "waiting=" + waiting in " ".join(" ".join(shown(view, 200, 40, wide=True)).split())
