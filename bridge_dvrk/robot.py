@@ -49,6 +49,7 @@ from bridge_dvrk.ros import (
 )
 from sims.config import DvrkSettings
 from sims.errors import ConfigError
+from sims.runtime import load_zenoh_file
 
 log = logging.getLogger("sims.bridge")
 
@@ -62,10 +63,7 @@ def robot_zenoh_config(d: DvrkSettings) -> zenoh.Config:
     """The robot session's config: ``dvrk.zenoh_config`` first, then the mode and the
     endpoint on top. Multicast scouting stays off unless the file turns it on."""
     if d.zenoh_config is not None:
-        try:
-            conf = zenoh.Config.from_file(str(d.zenoh_config))
-        except Exception as exc:  # zenoh raises ZError with the parser's message
-            raise ConfigError(f"setting 'dvrk.zenoh_config': cannot load {d.zenoh_config}: {exc}") from None
+        conf = load_zenoh_file(d.zenoh_config, "dvrk.zenoh_config")
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")

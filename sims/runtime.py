@@ -77,11 +77,7 @@ def zenoh_config(settings: Settings, service: str | None = None) -> zenoh.Config
     if z.secure is not None and z.mode != "router":
         z = z.model_copy(update={"mode": "client", "listen": [], "connect": z.connect or [DEFAULT_SECURE_ENDPOINT]})
     if z.config_file is not None:
-        _check_nesting(z.config_file)
-        try:
-            conf = zenoh.Config.from_file(str(z.config_file))
-        except Exception as exc:  # zenoh raises ZError with the parser's message
-            raise ConfigError(f"setting 'zenoh.config_file': cannot load {z.config_file}: {_one_line(exc)}") from None
+        conf = load_zenoh_file(z.config_file, "zenoh.config_file")
     else:
         conf = zenoh.Config()
     from_file = z.config_file is not None
@@ -126,6 +122,15 @@ def zenoh_config(settings: Settings, service: str | None = None) -> zenoh.Config
 
 
 MAX_CONFIG_DEPTH = 64  # a real zenoh config nests about 6 deep
+
+
+def load_zenoh_file(path, setting: str) -> zenoh.Config:  # noqa: ANN001
+    """A Zenoh JSON5 config file, or a one-line ConfigError naming ``setting``."""
+    _check_nesting(path)
+    try:
+        return zenoh.Config.from_file(str(path))
+    except Exception as exc:  # zenoh raises ZError with the parser's message
+        raise ConfigError(f"setting '{setting}': cannot load {path}: {_one_line(exc)}") from None
 
 
 def _check_nesting(path) -> None:  # noqa: ANN001

@@ -664,3 +664,37 @@ def test_gripper_joint_state_reaches_the_frame():
     f = a.frame(1, 1, 10.1)
     assert f.left.gripper == pytest.approx(0.42) and f.right.gripper is None
     assert a.frame(2, 2, 10.5).left.gripper is None  # older than the input timeout: not shown as fresh
+
+
+@pytest.mark.integration
+def test_ros_distro_detected_from_the_robot_and_a_wrong_one_refused(bus, tmp_path) -> None:
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        bridge = bus.start("run", "bridge", "--source", "rmw_zenoh", *_robot(bus))
+        wrong = bus.start("run", "bridge", "--source", "rmw_zenoh", *_robot(bus), "--set", "dvrk.ros_distro=jazzy",
+                          "--namespace", bus.namespace + "x")
+        with FakeDvrk(bus.endpoint, distro="humble") as fake:
+            # Humble's keys carry no type hash: the bridge takes Humble's definitions and hashes
+            humble = lambda: fake.has_subscriber("/MTML/measured_cp", POSE) and any(  # noqa: E731
+                e.hash == HUMBLE_TYPE_HASH for e in fake.entities("MS"))
+            assert watch.wait_for(humble, 20), fake.entities("MS")
+            for _ in range(10):
+                _robot_tick(fake, clutch=False)
+                watch.serve(0.02)
+            assert watch.wait_for(lambda: watch.stats is not None and watch.stats.extra.get("ros_distro") == "humble", 5)
+            assert any(not f.stale for f in watch.frames), "Humble's CDR decoded into fresh frames"
+            assert wrong.wait(timeout=20) == 2
+    out = bus.output(wrong).strip().splitlines()
+    assert "Traceback" not in bus.output(wrong)
+    assert out[-1].startswith("sims: error: setting 'dvrk.ros_distro': configured 'jazzy' but the robot's keys say "
+                              "'humble'"), out
+    assert bridge.poll() is None
+
+
+def test_a_bad_robot_zenoh_config_is_one_line(tmp_path) -> None:
+    from tests.conftest import run_cli
+
+    bad = tmp_path / "robot.json5"
+    bad.write_text("{ mode: ")
+    r = run_cli("run", "bridge", "--source", "rmw_zenoh", "--set", f"dvrk.zenoh_config={bad}", "--duration", "1")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "dvrk.zenoh_config" in r.stderr, r.stderr
