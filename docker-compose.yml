@@ -27,6 +27,11 @@ services:
   bridge:
     <<: *sims
     command: ["run", "bridge", "--source", "${SIMS_SOURCE:-sim}", "--config", "/etc/sims/sims.toml"]
+    environment:
+      SIMS_NAMESPACE: ${SIMS_NAMESPACE:-default}
+      # the robot PC's router for SIMS_SOURCE=rmw_zenoh|ros2dds (docs/dvrk.md); the
+      # container's own loopback is not the robot's: give the robot PC's address
+      SIMS_DVRK__ENDPOINT: ${SIMS_ROBOT:-tcp/127.0.0.1:7447}
     healthcheck:
       test: ["CMD", "sims", "health", "bridge", "--mine", "--config", "/etc/sims/sims.toml"]
       interval: 10s
