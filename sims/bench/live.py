@@ -60,6 +60,55 @@ def _proc_rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def drive(put, rate_hz: float, seconds: float, cpu_pids: dict[str, int] | None = None) -> tuple[int, list[dict]]:  # noqa: ANN001
+    """The source: WARMUP_S then ``seconds`` of two-arm frames at ``rate_hz``, each stamped
+    as it is put (``put(bytes)``); the CPU of ``cpu_pids`` over the measured part.
+    Returns the frames sent after the warm-up and the CPU figures."""
+    n_warm = int(WARMUP_S * rate_hz)
+    n = n_warm + int(seconds * rate_hz)
+    frames = _frames(rate_hz, n)
+    period = 1.0 / rate_hz
+    cpu0: dict[str, float] = {}
+    wall0 = 0.0
+    t_start = time.perf_counter()
+    for k, frame in enumerate(frames):
+        due = t_start + k * period
+        delay = due - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        if k == n_warm and cpu_pids:
+            cpu0 = {name: _proc_cpu(pid) for name, pid in cpu_pids.items()}
+            wall0 = time.perf_counter()
+        put(encode(frame.model_copy(update={"header": Header(seq=k, stamp_ns=time.time_ns())})))
+    cpu = []
+    if cpu_pids:
+        wall = time.perf_counter() - wall0
+        for name, pid in cpu_pids.items():
+            cpu.append({"service": name, "rate_hz": rate_hz,
+                        "cpu_pct": round(100 * (_proc_cpu(pid) - cpu0[name]) / wall, 2),
+                        "rss_mb": round(_proc_rss_mb(pid), 1)})
+    return n - n_warm, cpu
+
+
+def collect(got: list[tuple[int, bytes]], n_warm: int) -> tuple[list[float], int]:
+    """(arrival ns, payload) -> latencies (us) of the first arrival of each frame after the
+    warm-up, and how many distinct frames arrived. A payload is a scale or, from a floor
+    or a peer, the frame itself; anything else (a readiness probe) is skipped."""
+    latencies, seqs = [], set()
+    for recv_ns, payload in got:
+        try:
+            h = decode(payload, Scale).header
+        except Exception:  # noqa: BLE001 - the floor's payload is the frame itself
+            try:
+                h = decode(payload, KinematicsFrame).header
+            except Exception:  # noqa: BLE001 - a probe
+                continue
+        if h.seq >= n_warm and h.seq not in seqs:
+            seqs.add(h.seq)
+            latencies.append((recv_ns - h.stamp_ns) / 1000.0)
+    return latencies, len(seqs)
+
+
 class Bench:
     """One measurement: a session that is the source and the sink."""
 
@@ -115,39 +164,10 @@ class Bench:
             time.sleep(0.2)
         time.sleep(0.5)
         n_warm = int(WARMUP_S * self.rate_hz)
-        n = n_warm + int(seconds * self.rate_hz)
-        frames = _frames(self.rate_hz, n)
-        period = 1.0 / self.rate_hz
-        cpu0: dict[str, float] = {}
-        t_start = time.perf_counter()
-        for k, frame in enumerate(frames):
-            due = t_start + k * period
-            delay = due - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            if k == n_warm and cpu_pids:
-                cpu0 = {name: _proc_cpu(pid) for name, pid in cpu_pids.items()}
-                wall0 = time.perf_counter()
-            msg = frame.model_copy(update={"header": Header(seq=k, stamp_ns=time.time_ns())})
-            pub.put(encode(msg))
-        cpu = []
-        if cpu_pids:
-            wall = time.perf_counter() - wall0
-            for name, pid in cpu_pids.items():
-                cpu.append({"service": name, "rate_hz": self.rate_hz,
-                            "cpu_pct": round(100 * (_proc_cpu(pid) - cpu0[name]) / wall, 2),
-                            "rss_mb": round(_proc_rss_mb(pid), 1)})
+        sent, cpu = drive(lambda payload: pub.put(payload), self.rate_hz, seconds, cpu_pids)
         time.sleep(0.5)
-        latencies, seqs = [], set()
-        for recv_ns, payload in got:
-            try:
-                h = decode(payload, Scale).header
-            except Exception:  # the floor's payload is the frame itself
-                h = decode(payload, KinematicsFrame).header
-            if h.seq >= n_warm and h.seq not in seqs:
-                seqs.add(h.seq)
-                latencies.append((recv_ns - h.stamp_ns) / 1000.0)
-        return Result(self.rate_hz, "", latencies, n - n_warm, len(seqs), cpu)
+        latencies, received = collect(got, n_warm)
+        return Result(self.rate_hz, "", latencies, sent, received, cpu)
 
 
 SERVICES = [

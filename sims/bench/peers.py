@@ -1,0 +1,276 @@
+"""The peers: the floor's bare relay chain (source, 3 relays, sink: 4 hops, no decoding,
+no work) on the systems a lab would build this pipeline on instead of Zenoh, measured
+in the same run as the pipeline and the floors, with the same frames (the same encoded
+bytes, stamped as they are sent) and the same warm-up.
+
+- ``cyclonedds``: Eclipse Cyclone DDS's Python binding, the DDS under ROS 2 (the stand-in
+  for an rclpy pipeline): reliable QoS, keep-all history, loopback only (no multicast,
+  the peer named), a domain of its own per run. Each relay is a listener that takes a
+  sample and writes it on, on Cyclone's own thread. As processes (one per relay) or in
+  one process (all three relays on one participant).
+- ``dora``: a dora-rs dataflow of Python nodes (``dora run``, no coordinator), source,
+  3 relays, sink; every input with a queue of 1,000 (dora's default of 10 drops the
+  oldest silently). dora's nodes are processes; there is no one-process variant.
+
+``missing(system)`` says why a peer cannot run here (its package not installed), so
+that the bench records the reason instead of the figure.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from importlib.util import find_spec
+from pathlib import Path
+
+from sims.bench import live
+
+SYSTEMS = ("cyclonedds", "dora")
+RELAYS = live.HOPS - 1
+PROBE = b"probe"
+DORA_QUEUE = 1000
+
+# Loopback only: no multicast (discovery by the one peer named), participants indexed
+# automatically so that several processes share the host's unicast ports.
+CYCLONE_URI = (
+    "<CycloneDDS><Domain id='any'><General><Interfaces><NetworkInterface address='127.0.0.1'/></Interfaces>"
+    "<AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex>"
+    "<MaxAutoParticipantIndex>40</MaxAutoParticipantIndex><Peers><Peer address='127.0.0.1'/></Peers>"
+    "</Discovery></Domain></CycloneDDS>"
+)
+
+
+def missing(system: str) -> str | None:
+    """Why ``system`` cannot run here, or None."""
+    if system == "cyclonedds":
+        return None if find_spec("cyclonedds") else "the Python package cyclonedds is not installed (pip install 'sims[bench]')"
+    if system == "dora":
+        if not find_spec("dora"):
+            return "the Python package dora-rs is not installed (pip install 'sims[bench]')"
+        return None if _dora_cli() else "the dora command (Python package dora-rs-cli) is not installed"
+    raise ValueError(f"not a peer: {system!r} (one of {', '.join(SYSTEMS)})")
+
+
+def _dora_cli() -> str | None:
+    here = Path(sys.executable).parent / "dora"
+    return str(here) if here.exists() else shutil.which("dora")
+
+
+def _domain(port: int) -> int:
+    return port % 200 + 1  # a domain of its own per run (0 is ROS 2's default)
+
+
+# -- Cyclone DDS ---------------------------------------------------------------------
+
+def _cyclone():  # noqa: ANN202 - the binding, imported only when a Cyclone peer runs
+    os.environ["CYCLONEDDS_URI"] = CYCLONE_URI
+    from cyclonedds.core import Listener, Policy, Qos
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.idl import IdlStruct
+    from cyclonedds.idl.types import sequence, uint8
+    from cyclonedds.pub import DataWriter
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+    from cyclonedds.util import duration
+
+    # built so, not with a class statement: this module's annotations are strings, which
+    # the binding resolves as names of this module
+    Blob = dataclass(type("Blob", (IdlStruct,), {"__annotations__": {"data": sequence[uint8]}}, typename="sims_bench::Blob"))
+
+    qos = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepAll,
+              Policy.Durability.Volatile)
+    return DomainParticipant, Topic, DataReader, DataWriter, Listener, Blob, qos
+
+
+def cyclone_relays(domain: int, hops: list[str]) -> list:
+    """On one participant, a relay for each consecutive pair of ``hops`` (topic names):
+    take every sample and write it on, from Cyclone's listener thread."""
+    DomainParticipant, Topic, DataReader, DataWriter, Listener, Blob, qos = _cyclone()
+    dp = DomainParticipant(domain)
+    keep: list = [dp]
+    for a, b in zip(hops, hops[1:]):
+        writer = DataWriter(dp, Topic(dp, b, Blob, qos=qos), qos=qos)
+
+        def on_data(reader, writer=writer) -> None:  # noqa: ANN001
+            for s in reader.take(N=64):
+                writer.write(s)
+
+        keep += [writer, DataReader(dp, Topic(dp, a, Blob, qos=qos), qos=qos, listener=Listener(on_data_available=on_data))]
+    return keep
+
+
+def cyclone(mode: str, rate_hz: float, seconds: float, port: int) -> live.Result:
+    """The chain on Cyclone DDS: this process the source and the sink, the relays as
+    processes (``processes``) or all in one (``in_process``)."""
+    domain = _domain(port)
+    hops = [f"sims_bench_{port}_hop{i}" for i in range(live.HOPS)]
+    DomainParticipant, Topic, DataReader, DataWriter, Listener, Blob, qos = _cyclone()
+    argv = [sys.executable, "-m", "sims.bench.peers", "cyclone-relay", str(domain)]
+    if mode == "processes":
+        argvs = {f"cyclonedds relay {i + 1}": [*argv, hops[i], hops[i + 1]] for i in range(RELAYS)}
+    else:
+        argvs = {"cyclonedds relays, one process": [*argv, *hops]}
+    env = {**os.environ, "CYCLONEDDS_URI": CYCLONE_URI}
+    procs = [subprocess.Popen(a, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env) for a in argvs.values()]
+    try:
+        dp = DomainParticipant(domain)
+        got: list[tuple[int, bytes]] = []
+        arrived = threading.Event()
+
+        def on_data(reader) -> None:  # noqa: ANN001 - stamped on Cyclone's thread as it arrives
+            for s in reader.take(N=64):
+                got.append((time.time_ns(), bytes(s.data)))
+            arrived.set()
+
+        writer = DataWriter(dp, Topic(dp, hops[0], Blob, qos=qos), qos=qos)
+        sink = DataReader(dp, Topic(dp, hops[-1], Blob, qos=qos), qos=qos, listener=Listener(on_data_available=on_data))
+        end = time.monotonic() + 60
+        while not arrived.is_set():  # probes until one has gone all the way: every hop matched
+            if time.monotonic() > end:
+                raise RuntimeError("the Cyclone DDS relays did not come up")
+            writer.write(Blob(PROBE))
+            arrived.wait(0.1)
+        time.sleep(0.5)
+        sent, cpu = live.drive(lambda payload: writer.write(Blob(payload)), rate_hz, seconds,
+                               {name: p.pid for name, p in zip(argvs, procs)})
+        time.sleep(0.5)
+        latencies, received = live.collect(list(got), int(live.WARMUP_S * rate_hz))
+        del sink
+        return live.Result(rate_hz, mode, latencies, sent, received, cpu)
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+# -- dora-rs -------------------------------------------------------------------------
+
+def dataflow(directory: Path, rate_hz: float, seconds: float) -> Path:
+    """The dataflow file: source -> relay1 -> relay2 -> relay3 -> sink, Python nodes of
+    this module, every input with a queue of DORA_QUEUE."""
+    def node(nid: str, role: str, inputs: dict[str, str]) -> dict:
+        n = {"id": nid, "path": sys.executable,
+             "args": f"-m sims.bench.peers dora-{role} {directory} {rate_hz} {seconds}"}
+        if inputs:
+            n["inputs"] = {k: {"source": v, "queue_size": DORA_QUEUE} for k, v in inputs.items()}
+        if role != "sink":
+            n["outputs"] = ["out"]
+        return n
+
+    chain = ["source", *(f"relay{i + 1}" for i in range(RELAYS))]
+    nodes = [node("source", "source", {})]
+    nodes += [node(f"relay{i + 1}", "relay", {"in": f"{chain[i]}/out"}) for i in range(RELAYS)]
+    nodes.append(node("sink", "sink", {"in": f"{chain[-1]}/out"}))
+    path = directory / "dataflow.yml"
+    path.write_text(json.dumps({"nodes": nodes}, indent=1))  # JSON is YAML
+    return path
+
+
+def dora(rate_hz: float, seconds: float, port: int) -> live.Result:  # noqa: ARG001 - no port: dora picks its own
+    with tempfile.TemporaryDirectory(prefix="sims-bench-dora-") as d:
+        directory = Path(d)
+        flow = dataflow(directory, rate_hz, seconds)
+        try:
+            subprocess.run([_dora_cli(), "run", str(flow)], cwd=d, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, timeout=60 + 3 * (seconds + live.WARMUP_S), check=False)
+        except subprocess.TimeoutExpired as e:
+            raise RuntimeError("the dora dataflow did not finish") from e
+        try:
+            src = json.loads((directory / "source.json").read_text())
+            sink = json.loads((directory / "sink.json").read_text())
+        except FileNotFoundError as e:
+            raise RuntimeError(f"the dora dataflow did not run: {e.filename} missing") from e
+    return live.Result(rate_hz, "processes", sink["latency_us"], src["sent"], sink["received"], src["cpu"])
+
+
+def _dora_source(directory: Path, rate_hz: float, seconds: float) -> None:
+    import pyarrow as pa
+    from dora import Node
+
+    node = Node()
+    end = time.monotonic() + 30
+    while len(list(directory.glob("relay*.pid"))) < RELAYS or not (directory / "sink.pid").exists():
+        if time.monotonic() > end:
+            raise RuntimeError("the dora relays did not start")
+        time.sleep(0.05)
+    time.sleep(0.5)
+    pids = {f"dora relay {i + 1}": int(p.read_text()) for i, p in enumerate(sorted(directory.glob("relay*.pid")))}
+    sent, cpu = live.drive(lambda payload: node.send_output("out", pa.array(memoryview(payload), type=pa.uint8())),
+                           rate_hz, seconds, pids)
+    (directory / "source.json").write_text(json.dumps({"sent": sent, "cpu": cpu}))
+    time.sleep(0.5)
+    node.send_output("out", pa.array(memoryview(b"end"), type=pa.uint8()))
+
+
+def _dora_relay(directory: Path) -> None:
+    from dora import Node
+
+    node = Node()
+    (directory / f"relay{os.getpid()}.pid").write_text(str(os.getpid()))
+    for event in node:
+        if event["type"] == "INPUT":
+            node.send_output("out", event["value"])
+        elif event["type"] == "STOP":
+            break
+
+
+def _dora_sink(directory: Path, rate_hz: float) -> None:
+    from dora import Node
+
+    node = Node()
+    (directory / "sink.pid").write_text(str(os.getpid()))
+    got: list[tuple[int, bytes]] = []
+    for event in node:
+        if event["type"] == "INPUT":
+            t = time.time_ns()
+            payload = event["value"].to_numpy(zero_copy_only=False).tobytes()
+            if payload == b"end":
+                break
+            got.append((t, payload))
+        elif event["type"] == "STOP":
+            break
+    latencies, received = live.collect(got, int(live.WARMUP_S * rate_hz))
+    (directory / "sink.json").write_text(json.dumps({"latency_us": latencies, "received": received}))
+
+
+def run(system: str, mode: str, rate_hz: float, seconds: float, port: int) -> live.Result:
+    if system == "cyclonedds":
+        return cyclone(mode, rate_hz, seconds, port)
+    if system == "dora":
+        return dora(rate_hz, seconds, port)
+    raise ValueError(f"not a peer: {system!r}")
+
+
+def main(argv: list[str]) -> None:
+    role, *rest = argv
+    if role == "cyclone-relay":
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+        keep = cyclone_relays(int(rest[0]), rest[1:])
+        stop.wait()
+        del keep
+    elif role == "dora-source":
+        _dora_source(Path(rest[0]), float(rest[1]), float(rest[2]))
+    elif role == "dora-relay":
+        _dora_relay(Path(rest[0]))
+    elif role == "dora-sink":
+        _dora_sink(Path(rest[0]), float(rest[1]))
+    else:
+        raise SystemExit(f"not a role: {role!r}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
