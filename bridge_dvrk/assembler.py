@@ -59,6 +59,24 @@ class FrameAssembler:
     def clutch_pressed(self, pressed: bool) -> None:
         self.clutch = pressed
 
+    def take(self, role: str, arm: Arm | None, side: str | None, value: object, now_s: float) -> bool:
+        """One decoded robot sample by its topic's role (see bridge_dvrk.ros.Topic); False
+        for a role that is not kinematics (the scales), which the caller handles."""
+        if role == "pose":
+            position, rotation = value  # type: ignore[misc]
+            self.pose(arm, side, position, rotation, now_s)  # type: ignore[arg-type]
+        elif role == "twist":
+            self.velocity(arm, side, value, now_s)  # type: ignore[arg-type]
+        elif role == "gripper":
+            self.gripper(arm, value, now_s)  # type: ignore[arg-type]
+        elif role == "following":
+            self.following(arm, value)  # type: ignore[arg-type]
+        elif role == "clutch":
+            self.clutch_pressed(value)  # type: ignore[arg-type]
+        else:
+            return False
+        return True
+
     # frames -----------------------------------------------------------------------------
     @property
     def ready(self) -> bool:

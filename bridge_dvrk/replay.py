@@ -5,7 +5,8 @@ four blocks of 19 columns (MTML, MTMR, PSM left, PSM right): position (3), rotat
 (9, row-major), linear velocity (3), rotational velocity (3), gripper angle (1).
 Leader = MTM blocks, follower = PSM blocks; the files' own velocities are used.
 
-A SIMS recording (``.kin``) is a stream of msgpack-encoded KinematicsFrame messages,
+Rotations are taken as the nearest proper rotation of the file's matrix (see
+``_nearest_rotation``). A SIMS recording (``.kin``) is a stream of msgpack-encoded KinematicsFrame messages,
 as written by ``sims sim --out``. An MCAP recording gives its kinematics channel.
 """
 
@@ -17,8 +18,10 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import msgpack
+import numpy as np
 
 from sims.codec import encode, validate
+from sims.config import DvrkSettings, Settings
 from sims.errors import DecodeError, InputError
 from sims.messages import ArmKinematics, Header, KinematicsFrame, Side
 
@@ -32,9 +35,18 @@ _OFFSETS = {"left_leader": 0, "right_leader": 19, "left_follower": 38, "right_fo
 def _side(row: list[float], o: int) -> Side:
     return Side.model_construct(
         position=(row[o], row[o + 1], row[o + 2]),
-        rotation=tuple(row[o + 3 : o + 12]),
+        rotation=_nearest_rotation(row[o + 3 : o + 12]),
         velocity=(row[o + 12], row[o + 13], row[o + 14]),
     )
+
+
+def _nearest_rotation(m: list[float]) -> tuple[float, ...]:
+    """JIGSAWS's matrices are orthonormal to about 1e-3 only (rounded in the files): the
+    nearest rotation, as a dVRK's quaternion gives it, so that a trial and a ROS 2 bag of
+    it (poses as quaternions) have the same tool axis."""
+    from scipy.spatial.transform import Rotation
+
+    return tuple(float(v) for v in Rotation.from_matrix(np.reshape(m, (3, 3))).as_matrix().reshape(9))
 
 
 def _stamp_ns(k: int, rate_hz: float) -> int:
@@ -143,14 +155,20 @@ def read_recording(path: Path | str) -> list[KinematicsFrame]:
     return frames
 
 
-def read_frames(path: Path | str) -> list[KinematicsFrame]:
-    """Frames from a JIGSAWS ``.txt`` file, a SIMS ``.kin`` recording or the kinematics
-    channel of an MCAP recording (``sims record``, ``sims import``)."""
+def read_frames(path: Path | str, dvrk: DvrkSettings | None = None) -> list[KinematicsFrame]:
+    """Frames from a JIGSAWS ``.txt`` file, a SIMS ``.kin`` recording, the kinematics
+    channel of an MCAP recording (``sims record``, ``sims import``) or a ROS 2 bag of the
+    dVRK's topics (a rosbag2 folder, or its .mcap or .db3 file; ``dvrk`` maps its topics)."""
+    from bridge_dvrk.rosbag import is_rosbag, read_bag
     from sims.recording import is_recording, read_kinematics  # only MCAP inputs need mcap
 
     path = Path(path)
     if not path.exists():
         raise InputError(f"input file not found: {path}")
+    if is_rosbag(path):
+        return read_bag(path, dvrk).frames
+    if path.is_dir():
+        raise InputError(f"{path} is a folder, not a ROS 2 bag (no metadata.yaml) nor a recording")
     if path.suffix == ".mcap" or is_recording(path):
         return read_kinematics(path)
     if path.suffix == ".kin":
@@ -164,3 +182,21 @@ def restamp(frames: list[KinematicsFrame], start_ns: int) -> Iterator[Kinematics
     for f in frames:
         h = f.header
         yield f.model_copy(update={"header": Header.model_construct(seq=h.seq, stamp_ns=start_ns + h.stamp_ns - t0, schema_version=1)})
+
+
+def at_source_rate(settings: Settings, frames: list[KinematicsFrame]) -> Settings:
+    """``settings`` with ``rate_hz`` the source's own (a 30 Hz JIGSAWS trial steps by 1/30 s
+    from its first sample), unless ``rate_hz`` was given (flag, file or environment)."""
+    rate = nominal_rate_hz(frames)
+    if "rate_hz" in settings.model_fields_set or rate is None or not 0 < rate <= 1000:
+        return settings
+    return settings.model_copy(update={"rate_hz": rate})
+
+
+def nominal_rate_hz(frames: list[KinematicsFrame]) -> float | None:
+    """The source's own rate: one over the median period of the frames' stamps."""
+    periods = sorted(b.header.stamp_ns - a.header.stamp_ns for a, b in zip(frames, frames[1:]))
+    periods = [p for p in periods if p > 0]
+    if not periods:
+        return None
+    return round(1e9 / periods[len(periods) // 2], 3)

@@ -110,7 +110,7 @@ def main(
     if source in ROS_SOURCES:
         _ros_main(settings, source, duration_s, composition)
         return
-    recorded = read_frames(input_path) if source == "replay" else None  # a bad file fails before going live
+    recorded = read_frames(input_path, settings.dvrk) if source == "replay" else None  # a bad file fails before going live
     with Node(settings, "bridge", instance_name(source), composition) as node:
         source_id = node.extra["source"] = new_source_id(source)
         scale = ScaleInput(settings, source_id, node.drop)
@@ -181,18 +181,9 @@ class RosInputs:
             node.drop(exc.reason)
             state.dropped.setdefault(topic.name, Counter())[exc.reason] += 1
             return
-        a = self.assembler
-        if topic.role == "pose":
-            a.pose(topic.arm, topic.side, *value, arrived)
-        elif topic.role == "twist":
-            a.velocity(topic.arm, topic.side, value, arrived)
-        elif topic.role == "gripper":
-            a.gripper(topic.arm, value, arrived)
-        elif topic.role == "following":
-            a.following(topic.arm, value)
-        elif topic.role == "clutch":
-            a.clutch_pressed(value)
-        elif topic.role == "scale":
+        if self.assembler.take(topic.role, topic.arm, topic.side, value, arrived):
+            return
+        if topic.role == "scale":
             # a teleop's applied scale: its own sink's read-back (with the console's
             # set_scale, both teleops' scales are that one sink's)
             sink = self.sinks.get(topic.arm) or self.sinks.get(None)

@@ -190,6 +190,19 @@ def build_parser() -> argparse.ArgumentParser:
     ip.add_argument("--out", type=Path, required=True, help="directory for the .mcap files")
     ip.add_argument("--force", action="store_true", help="overwrite recordings that exist in DIR")
     _common(ip, zenoh=False)
+    ip = isub.add_parser("rosbag2", help="a ROS 2 bag of the dVRK's topics (folder, .mcap or .db3) as a recording")
+    ip.add_argument("bag", type=Path, help="the rosbag2 folder, or its .mcap or .db3 file")
+    ip.add_argument("--out", type=Path, required=True, help="the .mcap recording to write")
+    ip.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    _common(ip, zenoh=False)
+
+    p = sub.add_parser("export", help="a recording for the lab's ROS 2 tools")
+    p.add_argument("input", type=Path, help="the SIMS recording (.mcap)")
+    p.add_argument("--ros2-bag", type=Path, required=True, metavar="OUT",
+                   help="write a ROS 2 bag folder: the dVRK's topics and /sims/msf, /sims/{arm}/...")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="the bag's storage (default mcap)")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    _common(p, zenoh=False)
 
     p = sub.add_parser("topics", help="list, echo and measure the keys on the bus (like ros2 topic)")
     tsub = p.add_subparsers(dest="topics_command", required=True, metavar="ACTION")
@@ -299,6 +312,12 @@ def dispatch(args: argparse.Namespace) -> int:
     if args.command == "up":
         from sims.supervisor import up
 
+        if args.source == "replay" and args.input is not None:
+            from bridge_dvrk.replay import at_source_rate, read_frames
+
+            # every service steps at the recording's own rate (a 30 Hz trial: 1/30 s), as offline
+            settings = at_source_rate(settings, read_frames(args.input, settings.dvrk))
+
         if settings.zenoh.secure is not None:  # before anything starts: one identity a process, each one's certificate
             from sims.secure import SERVICES, check, refuse_composition
 
@@ -386,7 +405,7 @@ def dispatch(args: argparse.Namespace) -> int:
         from sims.foxglove.server import serve
 
         return serve(settings, args.host, args.port, args.duration)
-    if args.command in ("record", "replay", "import", "topics", "top", "report", "recover"):
+    if args.command in ("record", "replay", "import", "export", "topics", "top", "report", "recover"):
         return _tools(args, settings)
     raise AssertionError(args.command)
 
@@ -406,11 +425,21 @@ def _tools(args: argparse.Namespace, settings: Settings) -> int:
         summary = replay(settings, args.input, args.rate, args.as_fast_as_possible, args.keys)
         print(summary.line(), file=sys.stderr)
         return 130 if summary.stopped else 0
+    elif args.command == "import" and args.import_format == "rosbag2":
+        from sims.importer import import_rosbag2
+
+        done = import_rosbag2(args.bag, args.out, settings, overwrite=args.force)
+        print(f"{done.source}: {done.frames} frames -> {done.out}", file=sys.stderr)
     elif args.command == "import":
         from sims.importer import import_jigsaws
 
         for done in import_jigsaws(args.files, args.out, settings.namespace, overwrite=args.force):
             print(f"{done.source}: {done.frames} frames -> {done.out}", file=sys.stderr)
+    elif args.command == "export":
+        from sims.importer import export_rosbag2
+
+        written = export_rosbag2(args.input, args.ros2_bag, settings, args.storage, overwrite=args.force)
+        print(f"{sum(written.values())} messages on {len(written)} topics -> {args.ros2_bag}", file=sys.stderr)
     elif args.command == "topics":
         from sims import topics
 

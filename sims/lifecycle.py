@@ -67,15 +67,16 @@ def calibrate(settings: Settings, duration_s: float, source: list[str]) -> int:
 
 def train(settings: Settings, recordings: list[Path]) -> int:
     """Offline: features of every recording, cut into sequences, refit per arm."""
-    from bridge_dvrk.replay import read_frames
+    from bridge_dvrk.replay import at_source_rate, read_frames
     from services.feature_extractor.features import FeatureExtractor
 
     pdir = _profile_dir(settings)
     t = settings.trainer
     sequences: dict[str, list[np.ndarray]] = {a: [] for a in ARMS}
     for path in recordings:
-        frames = read_frames(path)
-        extractors = {a: FeatureExtractor.from_settings(a, settings) for a in ARMS}
+        frames = read_frames(path, settings.dvrk)
+        at_rate = at_source_rate(settings, frames)
+        extractors = {a: FeatureExtractor.from_settings(a, at_rate) for a in ARMS}
         buffers = {a: SequenceBuffer(t.min_points, t.max_points, t.qcd_threshold) for a in ARMS}
         for frame in tqdm(frames, desc=path.name, unit="frame", disable=not sys.stderr.isatty() or len(frames) < 5000):
             if frame.stale:

@@ -113,10 +113,11 @@ PROGRESS_MIN_FRAMES = 5000  # below this a run takes well under a second: no bar
 def run_file(settings: Settings, input_path: Path, out: Path, progress: bool = True) -> tuple[int, int]:
     """``sims offline``: a JIGSAWS file, a .kin or an MCAP recording to a trace CSV;
     returns (frames, rows). A progress bar on stderr for long inputs (on a terminal)."""
-    from bridge_dvrk.replay import read_frames
+    from bridge_dvrk.replay import at_source_rate, read_frames
 
-    pipeline = Pipeline(settings)  # a bad model fails before a long read
-    frames = read_frames(input_path)
+    Pipeline(settings)  # a bad model fails before a long read
+    frames = read_frames(input_path, settings.dvrk)
+    pipeline = Pipeline(at_source_rate(settings, frames))  # the source's rate, for the first step too
     if progress and len(frames) >= PROGRESS_MIN_FRAMES:
         from tqdm import tqdm
 

@@ -1,5 +1,8 @@
 """``sims replay IN.mcap [--rate R | --as-fast-as-possible] [--keys ...]``.
 
+IN may also be a ROS 2 bag of the dVRK's topics (a rosbag2 folder, or its .mcap or
+.db3): its kinematics frames are replayed on ``kinematics``, as the bridge builds them.
+
 Republishes a recording's messages, unchanged (stamps included: the services ramp on
 the source stamps and judge staleness on their own clock), on the same keys rebased into
 the current namespace, with the original timing: message i goes out at
@@ -80,6 +83,42 @@ def wait_for_subscriber(node: Node, pub: zenoh.Publisher, timeout_s: float = MAT
     return pub.matching_status.matching
 
 
+@dataclass(frozen=True)
+class _Record:
+    topic: str
+    message: BaseModel
+    log_time_ns: int
+
+
+class BagFrames:
+    """A ROS 2 bag of the dVRK's topics, read as a recording of its kinematics frames
+    (built as the live bridge builds them, see bridge_dvrk/rosbag.py)."""
+
+    NAMESPACE = "bag"
+
+    def __init__(self, path: Path, settings: Settings) -> None:
+        from bridge_dvrk.rosbag import read_bag
+
+        self.bag = read_bag(path, settings.dvrk)
+        self.topic = keys.kinematics(self.NAMESPACE)
+        self.topics = {self.topic}
+        self.warnings = [f"dropped {n} {why}" for why, n in sorted(self.bag.dropped.items())]
+
+    def messages(self, select=None):  # noqa: ANN001, ANN201
+        if select is None or select(self.topic):
+            for f in self.bag.frames:
+                yield _Record(self.topic, f, f.header.stamp_ns)
+
+    def why(self) -> str:
+        return ""
+
+
+def _open(path: Path, settings: Settings) -> RecordingReader | BagFrames:
+    from bridge_dvrk.rosbag import is_rosbag
+
+    return BagFrames(Path(path), settings) if is_rosbag(path) else RecordingReader(path)
+
+
 def _payload(message: BaseModel | object) -> bytes:
     return encode(message) if isinstance(message, BaseModel) else msgpack.packb(message, use_bin_type=True)
 
@@ -88,7 +127,7 @@ def replay(settings: Settings, path: Path, rate: float = 1.0, as_fast_as_possibl
            key_patterns: list[str] | None = None) -> ReplaySummary:
     if not rate > 0:
         raise ConfigError(f"setting 'rate': must be > 0 (got {rate})")
-    reader = RecordingReader(path)  # a file that is not MCAP fails before going live
+    reader = _open(path, settings)  # a file that is not a recording fails before going live
     select = KeySelector(key_patterns)
     summary = ReplaySummary(Path(path))
     node = Node(settings, "replay", instance_name())

@@ -38,7 +38,7 @@ LABEL_COLOURS = {"fine": "#2b83ba", "neutral": "#bdbdbd", "coarse": "#d7191c"}
 CLUTCH_COLOUR = "#fdae61"
 MAX_PLOT_POINTS = 20_000
 SMOOTH_S = 0.5  # the figures' smoothing window: per-sample memberships and labels flicker at 30-60 Hz
-CLUTCHLESS_FORMATS = {"jigsaws"}  # sources without a clutch signal: its metrics are "not in this data"
+CLUTCHLESS_FORMATS = {"jigsaws", "rosbag2 without a clutch topic"}  # sources without a clutch signal: its metrics are "not in this data"
 NOT_IN_DATA = "not in this data"
 
 
@@ -81,6 +81,10 @@ class Trace:
 
 
 def load_trace(path: Path, settings: Settings) -> Trace:
+    from bridge_dvrk.rosbag import is_rosbag
+
+    if is_rosbag(path):
+        return _bag_trace(path, settings)
     reader = RecordingReader(path)
     frames: list[KinematicsFrame] = []
     intents: dict[str, list[Intent]] = {}
@@ -116,16 +120,8 @@ def load_trace(path: Path, settings: Settings) -> Trace:
             if i is not None:
                 msf[i], msf_arm["left"][i], msf_arm["right"][i] = s.msf, s.msf_left, s.msf_right
     else:
-        from sims.offline import Pipeline
-
         origin = f"offline pipeline (estimator {settings.arbiter_estimator}; the recording has no intent/msf)"
-        pipeline = Pipeline(settings)
-        for i, frame in enumerate(frames):
-            for row in pipeline.step(frame):
-                scores[row.arm][i] = (row.u_fine, row.u_neutral, row.u_coarse)
-                labels[row.arm][i] = row.label
-                msf_arm[row.arm][i] = row.msf_arm
-                msf[i] = row.msf
+        _run_offline(frames, settings, scores, labels, msf_arm, msf)
     return Trace(
         stamp_ns=np.array([f.header.stamp_ns for f in frames], dtype=np.int64),
         seq=np.array([f.header.seq for f in frames], dtype=np.int64),
@@ -136,6 +132,47 @@ def load_trace(path: Path, settings: Settings) -> Trace:
         warnings=list(reader.warnings), metadata=dict(reader.metadata),
         model_versions={a: sorted({it.model_version for it in intents.get(impl or "", []) if it.arm == a})
                         for a in ARMS},
+    )
+
+
+def _run_offline(frames: list[KinematicsFrame], settings: Settings, scores: dict[str, np.ndarray],
+                 labels: dict[str, np.ndarray], msf_arm: dict[str, np.ndarray], msf: np.ndarray) -> None:
+    """Labels and MSF of a recording that has none: the offline pipeline, at the source's rate."""
+    from bridge_dvrk.replay import at_source_rate
+    from sims.offline import Pipeline
+
+    pipeline = Pipeline(at_source_rate(settings, frames))
+    for i, frame in enumerate(frames):
+        for row in pipeline.step(frame):
+            scores[row.arm][i] = (row.u_fine, row.u_neutral, row.u_coarse)
+            labels[row.arm][i] = row.label
+            msf_arm[row.arm][i] = row.msf_arm
+            msf[i] = row.msf
+
+
+def _bag_trace(path: Path, settings: Settings) -> Trace:
+    """A ROS 2 bag of the dVRK's topics: its frames through the offline pipeline."""
+    from bridge_dvrk.rosbag import read_bag
+
+    bag = read_bag(path, settings.dvrk)
+    frames, n = bag.frames, len(bag.frames)
+    scores = {a: np.full((n, 3), np.nan) for a in ARMS}
+    labels = {a: np.full(n, -1, dtype=int) for a in ARMS}
+    msf_arm = {a: np.full(n, np.nan) for a in ARMS}
+    msf = np.full(n, np.nan)
+    _run_offline(frames, settings, scores, labels, msf_arm, msf)
+    fmt = "rosbag2" if bag.has_clutch else "rosbag2 without a clutch topic"
+    return Trace(
+        stamp_ns=np.array([f.header.stamp_ns for f in frames], dtype=np.int64),
+        seq=np.array([f.header.seq for f in frames], dtype=np.int64),
+        clutch=np.array([f.clutch for f in frames], dtype=bool),
+        phase=[f.phase for f in frames],
+        follower={a: np.array([f.arm(a).follower.position for f in frames]) for a in ARMS},
+        scores=scores, labels=labels, msf_arm=msf_arm, msf=msf,
+        origin=f"offline pipeline (estimator {settings.arbiter_estimator}) over the ROS 2 bag's dVRK topics",
+        warnings=[f"dropped {k}: {v}" for k, v in sorted(bag.dropped.items())],
+        metadata={"sims": {"format": fmt, "rate_hz": str(bag.rate_hz)}},
+        model_versions={a: [] for a in ARMS},
     )
 
 
@@ -427,7 +464,7 @@ def used_models(tr: Trace, settings: Settings) -> tuple[dict[str, dict[str, Any]
             except ValueError:
                 out[a] = None
         return out, "the starting model of each arm, recorded with the session"
-    from services.trainer.service import starting_model
+    from sims.profiles import starting_model
 
     try:
         return ({a: json.loads(starting_model(settings, a).model_dump_json()) for a in ARMS},

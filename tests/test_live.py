@@ -63,15 +63,19 @@ SAME = ("--set", "stale_timeout_s=2.0")
 
 
 def _replay_matches_offline(bus, tmp_path, recording) -> None:  # noqa: ANN001
+    from bridge_dvrk.replay import nominal_rate_hz, read_frames
+
     offline = tmp_path / "offline.csv"
-    r = run_cli("offline", str(recording), "--out", str(offline), *SAME)
+    r = run_cli("offline", str(recording), "--out", str(offline), *SAME)  # at the recording's own rate
     assert r.returncode == 0, r.stderr
     expected = read_trace(offline)
+    # services started one by one are told the source's rate (sims up --source replay does it)
+    rate = ("--rate-hz", str(nominal_rate_hz(read_frames(recording))))
 
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
         for argv in PIPELINE:
-            bus.start(*argv, *SAME)
+            bus.start(*argv, *SAME, *rate)
         assert watch.wait_for(lambda: len(watch.services()) >= 3, 30), watch.services()
         watch.wait_for(lambda: {"feature-extractor", "intent-estimator", "msf-arbiter"} <= watch.services()
                        and len(watch.stats) >= 5, 15)
@@ -95,6 +99,13 @@ def test_replayed_sim_run_live_equals_offline(bus, tmp_path) -> None:
 @needs_jigsaws
 def test_replayed_jigsaws_live_equals_offline(bus, tmp_path) -> None:
     _replay_matches_offline(bus, tmp_path, jigsaws_files()[0])
+
+
+@needs_jigsaws
+def test_a_ros2_bag_replayed_live_equals_offline(bus, tmp_path) -> None:
+    from tests.test_rosbag import bag_of_jigsaws
+
+    _replay_matches_offline(bus, tmp_path, bag_of_jigsaws(jigsaws_files()[0], tmp_path / "trial", "mcap", "jazzy"))
 
 
 def test_demo_msf_higher_in_coarse_than_fine(bus, tmp_path) -> None:
