@@ -30,11 +30,14 @@ from importlib.metadata import version
 from pathlib import Path
 
 from rich.console import Console
+from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 RATES = (60.0, 100.0, 1000.0)
 MODES = ("processes", "in_process")
 SECONDS = {60.0: 10.0, 100.0: 8.0, 1000.0: 6.0}
+SCALE_RATE = 100.0  # the dVRK's publish rate
+SCALE_SECONDS = 8.0
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -76,59 +79,147 @@ def machine() -> dict:
             "zenoh": version("eclipse-zenoh"), "date": time.strftime("%Y-%m-%d")}
 
 
-def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: bool = True) -> dict:
-    from sims.bench import live, offline
+def _peer_entry(system: str, mode: str, rate: float, results: list) -> dict:  # noqa: ANN001
+    """A peer's figures as bench.json's ``peers`` list has them; cpu_pct is per relay
+    (the mean of the relays', or the one process's when they share one)."""
+    e = {"system": system, "mode": mode, "rate_hz": rate, **_latency(results),
+         "max_us": round(statistics.median(max(r.latency_us) for r in results))}
+    e = {k: e[k] for k in ("system", "mode", "rate_hz", "p50_us", "p99_us", "max_us", "sent", "received")}
+    per_run = [statistics.mean(c["cpu_pct"] for c in r.cpu) for r in results]
+    e["cpu_pct"] = round(statistics.median(per_run), 2)
+    e["relays"] = len(results[0].cpu)
+    return e
+
+
+def _peer_reason(system: str, mode: str) -> str | None:
+    from sims.bench import peers
+
+    if system == "dora" and mode == "in_process":
+        return "dora-rs runs each Python node as its own process: no one-process variant (see its processes figure)"
+    return peers.missing(system)
+
+
+def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: bool = True,
+        scale_counts: tuple[int, ...] = (1, 2, 4, 8), compare: dict | None = None) -> dict:
+    from sims.bench import live, offline, peers, scale
 
     console = Console(stderr=True, width=170)
     result: dict = {"machine": machine(), "runs": runs, "warmup_s": live.WARMUP_S}
-
-    console.print("offline throughput ...")
-    frames = offline.frames()
-    # alternated, so that both see the same machine (its speed drifts during a run)
-    pairs = [(offline.fps(frames, runs=1), offline.fps(frames, naive=True, runs=1, limit=600)) for _ in range(5)]
-    fps = statistics.median(p for p, _ in pairs)
-    naive = statistics.median(n for _, n in pairs)
-    result["offline"] = {"fps": round(fps), "naive_fps": round(naive), "ratio": round(fps / naive, 1),
-                         "frames": len(frames)}
-
-    result["live"], result["cpu"] = [], []
-    port = 18100
+    reasons = {(s, m): _peer_reason(s, m) for s in peers.SYSTEMS for m in MODES}
+    # every step with what it should take, so that the bar says how long is left
+    start_s = 4.0
+    steps: list[tuple[str, float]] = [("offline throughput", 40.0)]
     for mode in MODES:
         for rate in rates:
-            pipes, floors, shaped = [], [], []
-            for k in range(runs):
-                console.print(f"live {mode} {rate:g} Hz, run {k + 1}/{runs} ...")
-                floors.append(live.floor(mode, rate, SECONDS[rate], port))
-                pipes.append(live.pipeline(mode, rate, SECONDS[rate], port + 1))
-                shaped.append(live.floor(mode, rate, SECONDS[rate], port + 2, topology="pipeline"))
-                port += 3
-            entry = {"rate_hz": rate, "mode": mode, **_latency(pipes),
-                     "max_us": round(statistics.median(max(r.latency_us) for r in pipes)),
-                     **_latency(floors, "floor_"), **_latency(shaped, "shaped_floor_")}
-            entry["p99_ratio"] = round(entry["p99_us"] / entry["floor_p99_us"], 2)
-            entry["p99_ratio_shaped"] = round(entry["p99_us"] / entry["shaped_floor_p99_us"], 2)
-            result["live"].append(entry)
-            if rate in (60.0, 1000.0):
-                for rs in (pipes, floors, shaped):  # the services, then the floors' relays, same run
-                    result["cpu"] += _cpu_medians(rs, mode, rate)
-    console.print("what one subscriber costs ...")
-    subs = [live.subscriber_cost(60.0, SECONDS[60.0], port + k) for k in range(runs)]
-    port += runs
-    result["subscriber_cpu"] = _cpu_medians(subs, "processes", 60.0)
+            n = 3 + sum(reasons[(s, mode)] is None for s in peers.SYSTEMS)
+            steps += [(f"live {mode} {rate:g} Hz", runs * n * (SECONDS[rate] + live.WARMUP_S + start_s))]
+    steps += [("subscriber cost", runs * (SECONDS[60.0] + live.WARMUP_S + start_s))]
+    steps += [(f"scale, {n} pipelines via {via}", SCALE_SECONDS + live.WARMUP_S + start_s + 2 * n)
+              for n in scale_counts for via in scale.VIAS]
     if trainer:
-        from sims.bench import trainer as tr
+        steps += [("trainer", 60.0)]
+    estimate = dict(steps)
 
-        console.print("trainer ...")
-        data = tr.ten_minutes_of_features()
-        result["trainer"] = {"refit": tr.refit_times(data),
-                             "estimator_latency": [tr.estimator_latency(port + 10 + k, 20.0, with_refit=w)
-                                                   for k, w in enumerate((False, True))]}
+    with Progress(TextColumn("{task.description:<44}"), BarColumn(), TaskProgressColumn(), TimeElapsedColumn(),
+                  TextColumn("left"), TimeRemainingColumn(), console=console, transient=False) as bar:
+        task = bar.add_task("bench", total=sum(estimate.values()))
+
+        def step(name: str, detail: str = "") -> None:
+            bar.update(task, description=f"{name}{', ' + detail if detail else ''}")
+
+        def done(name: str) -> None:
+            bar.advance(task, estimate[name])
+
+        step("offline throughput")
+        frames = offline.frames()
+        # alternated, so that both see the same machine (its speed drifts during a run)
+        pairs = [(offline.fps(frames, runs=1), offline.fps(frames, naive=True, runs=1, limit=600)) for _ in range(5)]
+        fps = statistics.median(p for p, _ in pairs)
+        naive = statistics.median(n for _, n in pairs)
+        result["offline"] = {"fps": round(fps), "naive_fps": round(naive), "ratio": round(fps / naive, 1),
+                             "frames": len(frames)}
+        done("offline throughput")
+
+        result["live"], result["cpu"], result["peers"] = [], [], []
+        port = 18100
+        for mode in MODES:
+            for rate in rates:
+                name = f"live {mode} {rate:g} Hz"
+                pipes, floors, shaped = [], [], []
+                others: dict[str, list] = {s: [] for s in peers.SYSTEMS if reasons[(s, mode)] is None}
+                for k in range(runs):
+                    # interleaved: every system sees the machine as it is in this round
+                    step(name, f"run {k + 1}/{runs}: zenoh floor")
+                    floors.append(live.floor(mode, rate, SECONDS[rate], port))
+                    step(name, f"run {k + 1}/{runs}: the pipeline")
+                    pipes.append(live.pipeline(mode, rate, SECONDS[rate], port + 1))
+                    step(name, f"run {k + 1}/{runs}: shaped floor")
+                    shaped.append(live.floor(mode, rate, SECONDS[rate], port + 2, topology="pipeline"))
+                    for j, system in enumerate(others):
+                        step(name, f"run {k + 1}/{runs}: {system} chain")
+                        others[system].append(peers.run(system, mode, rate, SECONDS[rate], port + 3 + j))
+                    port += 5
+                entry = {"rate_hz": rate, "mode": mode, **_latency(pipes),
+                         "max_us": round(statistics.median(max(r.latency_us) for r in pipes)),
+                         **_latency(floors, "floor_"), **_latency(shaped, "shaped_floor_")}
+                entry["p99_ratio"] = round(entry["p99_us"] / entry["floor_p99_us"], 2)
+                entry["p99_ratio_shaped"] = round(entry["p99_us"] / entry["shaped_floor_p99_us"], 2)
+                for system in peers.SYSTEMS:
+                    if system in others:
+                        pe = _peer_entry(system, mode, rate, others[system])
+                        result["peers"].append(pe)
+                        entry[f"p99_ratio_{system}"] = round(entry["p99_us"] / pe["p99_us"], 2)
+                    else:
+                        result["peers"].append({"system": system, "mode": mode, "rate_hz": rate,
+                                                "not_run": reasons[(system, mode)]})
+                result["live"].append(entry)
+                if rate in (60.0, 1000.0):
+                    for rs in (pipes, floors, shaped):  # the services, then the floors' relays, same run
+                        result["cpu"] += _cpu_medians(rs, mode, rate)
+                done(name)
+        step("subscriber cost")
+        subs = [live.subscriber_cost(60.0, SECONDS[60.0], port + k) for k in range(runs)]
+        port += runs
+        result["subscriber_cpu"] = _cpu_medians(subs, "processes", 60.0)
+        done("subscriber cost")
+
+        result["scale"] = []
+        for n in scale_counts:
+            for via in scale.VIAS:
+                name = f"scale, {n} pipelines via {via}"
+                step(name)
+                s = scale.run(n, via, SCALE_RATE, SCALE_SECONDS, port)
+                port += 1
+                lat = s.pop("latency_us")
+                result["scale"].append({**s, "p50_us": round(_pct(lat, 0.5)), "p99_us": round(_pct(lat, 0.99)),
+                                        "max_us": round(max(lat)) if lat else None})
+                done(name)
+        if trainer:
+            from sims.bench import trainer as tr
+
+            step("trainer")
+            data = tr.ten_minutes_of_features()
+            result["trainer"] = {"refit": tr.refit_times(data),
+                                 "estimator_latency": [tr.estimator_latency(port + 10 + k, 20.0, with_refit=w)
+                                                       for k, w in enumerate((False, True))]}
+            done("trainer")
     out.write_text(json.dumps(result, indent=2) + "\n")
     console.print(render(result))
+    if compare is not None:
+        from sims.bench.compare import table
+
+        console.print(table(compare, result))
     return result
 
 
+def _peer(result: dict, system: str, mode: str, rate: float) -> dict | None:
+    return next((p for p in result.get("peers", []) if p["system"] == system and p.get("mode") == mode
+                 and p["rate_hz"] == rate), None)
+
+
 def render(result: dict) -> Table:
+    from sims.bench.peers import SYSTEMS
+
     m = result["machine"]
     t = Table(title=f"SIMS bench, {m['date']}: {m['cores']} cores, {m['cpu']}, Python {m['python']}, "
                     f"Zenoh {m['zenoh']} (medians of {result['runs']} runs)")
@@ -138,18 +229,34 @@ def render(result: dict) -> Table:
     t.add_column("ratio", justify="right")
     t.add_column("shaped floor", justify="right")
     t.add_column("ratio", justify="right")
+    for system in SYSTEMS:
+        t.add_column(f"{system} chain", justify="right")
+        t.add_column("ratio", justify="right")
     o = result["offline"]
     t.add_row("offline pipeline, frames/s", f"{o['fps']:,}", f"naive {o['naive_fps']:,}", f"{o['ratio']}x")
     for e in result["live"]:
         lost = e["sent"] - e["received"]
+        cells = []
+        for system in SYSTEMS:
+            p = _peer(result, system, e["mode"], e["rate_hz"])
+            if p is None or "not_run" in p:
+                cells += ["not run", ""]
+            else:
+                cells += [f"{p['p50_us']} / {p['p99_us']} (lost {p['sent'] - p['received']}, cpu {p['cpu_pct']}%)",
+                          f"p99 {e.get(f'p99_ratio_{system}', '')}x"]
         t.add_row(f"live {e['rate_hz']:g} Hz {e['mode']}, p50 / p99 / max us",
                   f"{e['p50_us']} / {e['p99_us']} / {e['max_us']}  (lost {lost} of {e['sent']})",
                   f"{e['floor_p50_us']} / {e['floor_p99_us']}", f"p99 {e['p99_ratio']}x",
-                  f"{e['shaped_floor_p50_us']} / {e['shaped_floor_p99_us']}", f"p99 {e['p99_ratio_shaped']}x")
+                  f"{e['shaped_floor_p50_us']} / {e['shaped_floor_p99_us']}", f"p99 {e['p99_ratio_shaped']}x", *cells)
     for c in result["cpu"]:
         t.add_row(f"cpu {c['service']} ({c['mode']}) at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}% , {c['rss_mb']} MB", "", "")
     for c in result.get("subscriber_cpu", []):
         t.add_row(f"cpu {c['service']} at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}%", "", "")
+    for s in result.get("scale", []):
+        router = f", router cpu {s['router_cpu_pct']}%" if s["router_cpu_pct"] is not None else ""
+        t.add_row(f"scale: {s['pipelines']} pipelines via {s['via']} at {s['rate_hz']:g} Hz, p50 / p99 us",
+                  f"{s['p50_us']} / {s['p99_us']}  (lost {s['sent'] - s['received']} of {s['sent']})",
+                  f"cpu per pipeline {s['pipeline_cpu_pct']}%{router}", "")
     if "trainer" in result:
         r = result["trainer"]["refit"]
         t.add_row("refit, 10 min at 60 Hz", f"{r['trainer_refit_s']:.2f} s (all data {r['fit_all_s']:.2f} s)", "", "")
@@ -157,3 +264,19 @@ def render(result: dict) -> Table:
             t.add_row(f"estimator latency {'with' if e['with_refit'] else 'without'} a refit, p50 / p99 us",
                       f"{e['p50_us']:.0f} / {e['p99_us']:.0f}", "", "")
     return t
+
+
+def main(out: Path, runs: int, quick: bool = False, compare: Path | None = None) -> int:
+    """``sims bench``: the full bench, or ``quick`` (100 Hz and 1 kHz, one run, scale 1
+    and 2, no trainer); with ``compare``, the change against that earlier bench.json."""
+    old = None
+    if compare is not None:
+        try:
+            old = json.loads(compare.read_text())
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"sims bench --compare {compare}: {exc}") from None
+    if quick:
+        run(out, runs=1, rates=(100.0, 1000.0), trainer=False, scale_counts=(1, 2), compare=old)
+    else:
+        run(out, runs=runs, compare=old)
+    return 0
