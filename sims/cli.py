@@ -116,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="measure throughput, latency against the Zenoh floor, CPU; write bench.json")
     p.add_argument("--out", type=Path, default=Path("bench.json"))
     p.add_argument("--runs", type=int, default=3, help="runs per live configuration (medians are reported)")
-    p.add_argument("--quick", action="store_true", help="60 Hz and 1 kHz only, one run, no trainer part")
+    p.add_argument("--quick", action="store_true", help="100 Hz and 1 kHz only, one run, scale to 2, no trainer part")
+    p.add_argument("--compare", type=Path, metavar="OLD.json", help="then print the change from that earlier run (ratios)")
     _common(p, zenoh=False)
 
     p = sub.add_parser("router", help="run a Zenoh router (for machines without zenohd)")
@@ -342,13 +343,9 @@ def dispatch(args: argparse.Namespace) -> int:
             source = ["--source", "none"]
         return up(settings, args.impl, args.duration, trainer=args.trainer, source=source)
     if args.command == "bench":
-        from sims.bench import run as bench
+        from sims.bench import main as bench
 
-        if args.quick:
-            bench(args.out, runs=1, rates=(60.0, 1000.0), trainer=False)
-        else:
-            bench(args.out, runs=args.runs)
-        return 0
+        return bench(args.out, args.runs, quick=args.quick, compare=args.compare)
     if args.command == "router":
         from sims.router import main as router
 
