@@ -8,14 +8,13 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, get_origin
 
 from pydantic import BaseModel
 
 from sims.config import Settings, load_settings, parse_assignment, settings_json
+from sims import topology
 from sims.errors import ConfigError, SimsError
-
-SERVICES = ("feature-extractor", "intent-estimator", "msf-arbiter", "bridge", "trainer")
 
 
 def _common(p: argparse.ArgumentParser, zenoh: bool = True) -> None:
@@ -56,8 +55,12 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     for text in args.assign:
         key, value = parse_assignment(text)
         group, dot, field = key.partition(".")
-        if dot:
-            nested.setdefault(group, {})[field] = value
+        if dot:  # a.b.c=V: field c of b of the group a
+            target = nested.setdefault(group, {})
+            *path, last = field.split(".")
+            for part in path:
+                target = target.setdefault(part, {})
+            target[last] = value
         else:
             overrides[key] = value
     if nested:
@@ -66,10 +69,20 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         base = load_settings(args.config).model_dump(exclude_unset=True)
         for group, values in nested.items():
             field = Settings.model_fields.get(group)
-            if field is None or not (isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)):
+            grouped = get_origin(field.annotation) is dict if field is not None else False
+            if field is None or not (grouped or isinstance(field.annotation, type)
+                                     and issubclass(field.annotation, BaseModel)):
                 raise ConfigError(f"setting '{group}': not a group of settings (in --set {group}.…)")
-            overrides[group] = {**base.get(group, {}), **values}
+            overrides[group] = _merged(base.get(group, {}), values)
     return load_settings(args.config, **overrides)
+
+
+def _merged(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """``top`` over ``base``, nested dicts merged key by key."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -84,19 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run one service")
     rsub = p.add_subparsers(dest="service", required=True, metavar="SERVICE")
-    for name in SERVICES:
-        sp = rsub.add_parser(name, help=f"run the {name}")
-        if name in ("feature-extractor", "intent-estimator"):
-            sp.add_argument("--arm", required=True, choices=("left", "right"))
-        if name == "intent-estimator":
-            sp.add_argument("--impl", default="fcm", help="estimator implementation (fcm, speed, fixed, ...)")
-        if name == "bridge":
-            sp.add_argument("--source", default="sim", choices=("sim", "replay", "rmw_zenoh", "ros2dds"))
-            sp.add_argument("--input", type=Path, help="recording for --source replay (JIGSAWS .txt, .kin or .mcap)")
-            sp.add_argument("--robot", metavar="ENDPOINT", help="the robot PC's Zenoh router for rmw_zenoh/ros2dds "
-                            "(dvrk.endpoint; default tcp/127.0.0.1:7447)")
-        sp.add_argument("--duration", type=float, help="stop after this many seconds")
-        _common(sp)
+    topology.add_run_parsers(rsub, _common)
 
     p = sub.add_parser("up", help="start every service as its own process (restarts crashed ones)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
@@ -104,11 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: the arbiter's); the others run in shadow")
     p.add_argument("--user", help="start from this user's profile (see sims calibrate)")
     p.add_argument("--no-trainer", dest="trainer", action="store_false", help="do not run the online trainer")
-    p.add_argument("--source", default="sim", choices=("sim", "replay", "rmw_zenoh", "ros2dds", "none"),
+    p.add_argument("--source", default="sim", choices=(*topology.SOURCES, "none"),
                    help="the bridge's source (default sim; none: no bridge, kinematics come from elsewhere)")
     p.add_argument("--input", type=Path, help="recording for --source replay")
-    p.add_argument("--robot", metavar="ENDPOINT", help="the robot PC's Zenoh router for rmw_zenoh/ros2dds "
-                   "(dvrk.endpoint; default tcp/127.0.0.1:7447)")
+    p.add_argument("--robot", metavar="ENDPOINT", help=topology.ROBOT_HELP)
     p.add_argument("--in-process", action="store_true",
                    help="every service in this one process, still over Zenoh (as ROS 2 composable nodes)")
     _common(p)
@@ -338,10 +338,8 @@ def dispatch(args: argparse.Namespace) -> int:
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(code)
-        source = ["--source", args.source] + (["--input", str(args.input)] if args.input else [])
-        if args.source == "none":
-            source = ["--source", "none"]
-        return up(settings, args.impl, args.duration, trainer=args.trainer, source=source)
+        return up(settings, args.impl, args.duration, trainer=args.trainer, source=args.source,
+                  input_path=args.input if args.source != "none" else None)
     if args.command == "bench":
         from sims.bench import main as bench
 
@@ -361,7 +359,7 @@ def dispatch(args: argparse.Namespace) -> int:
     if args.command == "calibrate":
         from sims.lifecycle import calibrate
 
-        return calibrate(settings, args.duration, ["--source", args.source])
+        return calibrate(settings, args.duration, args.source)
     if args.command == "train":
         from sims.lifecycle import train
 
@@ -469,21 +467,7 @@ def _run(args: argparse.Namespace, settings: Settings) -> int:
     from sims.supervisor import follow_parent
 
     follow_parent()  # a child of `sims up` dies with it, even when it is killed outright
-    if args.service == "feature-extractor":
-        from services.feature_extractor.service import main as run
-        run(settings, args.arm, args.duration)
-    elif args.service == "intent-estimator":
-        from services.intent_estimator.service import main as run
-        run(settings, args.arm, args.impl, args.duration)
-    elif args.service == "msf-arbiter":
-        from services.msf_arbiter.service import main as run
-        run(settings, args.duration)
-    elif args.service == "trainer":
-        from services.trainer.service import main as run
-        run(settings, args.duration)
-    elif args.service == "bridge":
-        from bridge_dvrk.service import main as run
-        run(settings, args.source, args.input, args.duration)
+    topology.run(args, settings)
     return 0
 
 

@@ -11,7 +11,7 @@ from typing import TypeVar
 import msgpack
 from pydantic import BaseModel, ValidationError
 
-from sims.errors import DecodeError
+from sims.errors import DecodeError, first_error
 from sims.messages import SCHEMA_VERSION
 
 M = TypeVar("M", bound=BaseModel)
@@ -41,6 +41,4 @@ def validate(obj: object, model: type[M]) -> M:
     try:
         return model.model_validate(obj)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or model.__name__
-        raise DecodeError("schema", f"{model.__name__}.{where}: {first['msg']}") from None
+        raise DecodeError("schema", f"{model.__name__}.{first_error(exc, model.__name__)}") from None

@@ -31,7 +31,8 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
-from sims.errors import ConfigError
+from sims.errors import ConfigError, validation_errors
+from sims.estimators import validate_options
 from sims.messages import weights_problem
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7457"
@@ -154,6 +155,8 @@ class DvrkSettings(BaseModel):
     scale_rule: Literal["max", "per_arm"] = Field(
         default="max", description="max: both arms get the larger MSF (the paper); per_arm: each its own"
     )
+    publish_results: bool = Field(
+        default=True, description="SIMS's MSF and intents as ROS 2 topics /sims/... on the robot's graph")
     pair_set_scale_topic: str = "/{mtm}_{psm}/set_scale"
     pair_scale_topic: str = Field(default="/{mtm}_{psm}/scale", description="a teleop's applied scale")
     set_scale_topic: str = "/{console}/teleop/set_scale"
@@ -264,8 +267,8 @@ class Settings(BaseSettings):
         default=None, description="late-fusion weights w1..w3; default: the model's"
     )
     model_file: Path | None = Field(default=None, description="FCM model JSON; default: shipped")
-    speed_thresholds: tuple[float, float] = Field(
-        default=(0.1, 0.5), description="f1 thresholds of the 'speed' baseline: fine < a <= neutral < b <= coarse"
+    estimators: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="each estimator's own settings, [estimators.NAME] (sims/estimators.py)"
     )
 
     # MSF
@@ -324,9 +327,6 @@ class Settings(BaseSettings):
             raise ValueError(f"w_min ({self.w_min}) must be <= w_max ({self.w_max})")
         if self.calibration_msf is not None and not self.msf_min <= self.calibration_msf <= self.msf_max:
             raise ValueError(f"calibration_msf ({self.calibration_msf}) must lie in [msf_min, msf_max]")
-        a, b = self.speed_thresholds
-        if not 0 <= a < b <= 1:
-            raise ValueError("speed_thresholds must satisfy 0 <= a < b <= 1")
         return self
 
     @property
@@ -362,11 +362,8 @@ class Settings(BaseSettings):
 
 def _format(exc: ValidationError) -> str:
     parts = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"] if not isinstance(p, int))
-        msg = err["msg"].removeprefix("Value error, ")
+    for loc, msg, got in validation_errors(exc, indexes=False):
         if loc:
-            got = err.get("input")
             shown = "" if isinstance(got, dict) else f" (got {got!r})"
             parts.append(f"setting '{loc}': {msg}{shown}")
         else:
@@ -384,13 +381,16 @@ def load_settings(config_file: Path | str | None = None, **overrides: Any) -> Se
         key = "json_file" if path.suffix == ".json" else "toml_file"
         cls = type("Settings", (Settings,), {"model_config": {**Settings.model_config, key: path}})
     try:
-        return cls(**{k: v for k, v in overrides.items() if v is not None})
+        settings = cls(**{k: v for k, v in overrides.items() if v is not None})
     except ValidationError as exc:
         raise ConfigError(_format(exc)) from None
     except (ValueError, OSError) as exc:  # TOML/JSON syntax errors from the file sources
         raise ConfigError(f"config file {path}: {exc}") from None
     except RecursionError:
         raise ConfigError(f"config file {path}: nested too deeply to be settings") from None
+    for name, section in settings.estimators.items():  # each against its estimator's own Options
+        validate_options(name, section)
+    return settings
 
 
 def parse_assignment(text: str) -> tuple[str, Any]:

@@ -41,3 +41,20 @@ class ModelRejected(SimsError):
 
 class ServicesError(SimsError):
     """Services this command drives did not come up, stopped, or did not answer in time."""
+
+
+def validation_errors(exc, indexes: bool = True) -> list[tuple[str, str, object]]:  # noqa: ANN001
+    """A pydantic ValidationError as (where, message, input) per error: where is the
+    dotted field path (list indexes left out unless ``indexes``), the message without
+    pydantic's "Value error, " prefix. The one formatting of pydantic's errors."""
+    out = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"] if indexes or not isinstance(p, int))
+        out.append((where, err["msg"].removeprefix("Value error, "), err.get("input")))
+    return out
+
+
+def first_error(exc, default: str) -> str:  # noqa: ANN001
+    """``where: message`` of a ValidationError's first error (``default`` for where, at the top)."""
+    where, msg, _ = validation_errors(exc)[0]
+    return f"{where or default}: {msg}"

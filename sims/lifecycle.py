@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from services.trainer import profile
 from services.trainer.fit import accept, fit_model, refit
 from services.trainer.selection import SequenceBuffer
-from sims import keys
+from sims import keys, profiles
 from sims.config import Settings
 from sims.errors import ConfigError, InputError, ModelRejected, SimsError
 from sims.messages import ARMS, Features
+from sims.model import fit_defaults
 
 
 def _profile_dir(settings: Settings) -> Path:
@@ -33,7 +33,7 @@ def _profile_dir(settings: Settings) -> Path:
     return settings.profile_dir
 
 
-def calibrate(settings: Settings, duration_s: float, source: list[str]) -> int:
+def calibrate(settings: Settings, duration_s: float, source: str = "sim") -> int:
     from sims.runtime import Node, install_signal_handlers
     from sims.supervisor import Supervisor
 
@@ -55,12 +55,12 @@ def calibrate(settings: Settings, duration_s: float, source: list[str]) -> int:
     if len(rows) < settings.trainer.min_points:
         raise InputError(f"calibration recorded {len(rows)} samples, fewer than trainer.min_points "
                          f"({settings.trainer.min_points}): is the source publishing?")
-    model = fit_model(np.asarray(rows), m=settings.m or 2.0, weights=tuple(settings.weights or (1.0, 1.0, 1.0)),
-                      version=profile.next_version(pdir), seed=settings.trainer.seed,
+    model = fit_model(np.asarray(rows), *fit_defaults(settings),
+                      version=profiles.next_version(pdir), seed=settings.trainer.seed,
                       provenance={"user": settings.user, "kind": "calibration", "msf": settings.msf_nominal,
                                   "duration_s": duration_s, "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
     model = accept(model, settings.trainer.min_fpc, settings.trainer.min_separation)
-    path = profile.save(pdir, "both", model)
+    path = profiles.save(pdir, "both", model)
     _print_model(model, len(rows), path)
     return 0
 
@@ -88,7 +88,7 @@ def train(settings: Settings, recordings: list[Path]) -> int:
                 seq = buffers[arm].add(*extractor.update(frame))
                 if seq is not None:
                     sequences[arm].append(seq)
-    version = profile.next_version(pdir)
+    version = profiles.next_version(pdir)
     for arm in ARMS:
         if not sequences[arm]:
             raise InputError(f"{arm} arm: no training sequence in the recordings (need {t.min_points} samples "
@@ -98,7 +98,7 @@ def train(settings: Settings, recordings: list[Path]) -> int:
                                                               "recordings": [p.name for p in recordings]})
         except ModelRejected as exc:
             raise SimsError(f"{arm} arm: fitted model rejected: {exc}") from None
-        path = profile.save(pdir, arm, model)
+        path = profiles.save(pdir, arm, model)
         _print_model(model, sum(len(s) for s in sequences[arm]), path)
         version += 1
     return 0

@@ -12,10 +12,10 @@ from pathlib import Path
 from typing import NamedTuple
 
 from services.feature_extractor.features import FeatureExtractor
-from services.intent_estimator.estimators import IntentEstimator, create
 from services.msf_arbiter.ramp import MsfArbiter, RampParams
 from sims.config import Settings
 from sims.errors import InputError
+from sims.estimators import IntentEstimator, create
 from sims.messages import ARMS, KinematicsFrame
 
 COLUMNS = ("seq", "t", "arm", "f1", "f2", "f3", "u_fine", "u_neutral", "u_coarse", "label", "confidence", "msf_arm", "msf")

@@ -3,6 +3,8 @@
 ``scope`` is an arm (``left``/``right``, from the online trainer) or ``both`` (from
 calibration). Versions rise across the profile; an arm starts from the newest model
 for it or for both. Files are written atomically (temp file, then rename).
+
+:func:`starting_model` is the one choice of where a service's model comes from.
 """
 
 from __future__ import annotations
@@ -13,8 +15,7 @@ import re
 import tempfile
 from pathlib import Path
 
-from services.intent_estimator.fcm import load_model
-from sims.messages import FcmModel
+from sims.model import FcmModel, load_model
 
 _NAME = re.compile(r"^(left|right|both)-v(\d+)\.json$")
 
@@ -41,6 +42,15 @@ def latest(profile_dir: Path, arm: str) -> FcmModel | None:
         if scope in (arm, "both"):
             return load_model(path)
     return None
+
+
+def starting_model(settings, arm: str) -> FcmModel:  # noqa: ANN001
+    """The profile's newest model for the arm, else the model file (or the shipped one)."""
+    if settings.profile_dir is not None:
+        found = latest(settings.profile_dir, arm)
+        if found is not None:
+            return found
+    return load_model(settings.model_file)
 
 
 def save(profile_dir: Path, scope: str, model: FcmModel) -> Path:

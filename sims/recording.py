@@ -201,7 +201,7 @@ class RecordingWriter:
 
 def write_settings_metadata(writer: RecordingWriter, settings: Any) -> None:
     """The effective settings and each arm's starting model, as the report shows them."""
-    from services.trainer.service import starting_model  # the estimators' own choice of model
+    from sims.profiles import starting_model  # the estimators' own choice of model
     from sims.config import settings_json
 
     writer.add_metadata(SETTINGS_METADATA, {"json": settings_json(settings)})

@@ -1,9 +1,11 @@
 """The small service runtime: a Zenoh session from settings, a liveliness token,
 stats once a second, one bounded work queue, clean shutdown on SIGINT/SIGTERM.
 
-A service is a :class:`Node` plus handlers: ``handler(message) -> message | None``;
-what a handler returns is published. One lock guards the handlers, so a service's
-pure core is never entered from two threads at once.
+A service is a :class:`Node` plus handlers: ``handler(message, rx_ns) -> message | None``
+(``rx_ns``: when the sample arrived, on this machine's clock); what a handler returns
+is published. One lock guards the handlers, so a service's pure core is never entered
+from two threads at once. The Node talks to a :class:`~sims.bus.Bus`: Zenoh, or the
+in-memory one of the unit tests.
 
 Where a handler runs, for a node made with ``inline=True``: a sample is handled at once
 on the Zenoh thread that delivered it (no thread hand-off: the floor's path) while the
@@ -35,6 +37,7 @@ import zenoh
 from pydantic import BaseModel
 
 from sims import keys
+from sims.bus import Bus, Query, Reply, ZenohBus
 from sims.codec import decode, encode
 from sims.config import DEFAULT_ENDPOINT, DEFAULT_SECURE_ENDPOINT, Settings
 from sims.errors import ConfigError, DecodeError
@@ -43,7 +46,7 @@ from sims.secure import apply_tls, refuse_composition
 
 log = logging.getLogger("sims")
 
-Handler = Callable[[Any], BaseModel | None]
+Handler = Callable[[Any, int], BaseModel | None]  # (message, rx_ns) -> what to publish
 
 # Python handlers run on Zenoh's receive threads and serialise on the interpreter lock
 # anyway: a second receive worker only adds lock hand-offs (measured: in one process at
@@ -193,6 +196,7 @@ class Composition:
         self.settings = settings
         self.stop = threading.Event()
         self.session: zenoh.Session | None = None
+        self.bus: Bus | None = None
         # the nodes may gc.freeze() the process (see Node.serve_until): right when the
         # composition is the process; not for one a longer program opens and closes
         self.freeze = freeze
@@ -201,6 +205,7 @@ class Composition:
         refuse_composition(self.settings.zenoh.secure)
         zenoh.try_init_log_from_env()
         self.session = zenoh.open(zenoh_config(self.settings))
+        self.bus = ZenohBus(self.session, owned=False)
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -208,6 +213,7 @@ class Composition:
         if self.session is not None:
             self.session.close()
             self.session = None
+            self.bus = None
 
     def run(self, services: list[tuple[str, Callable[..., None], dict[str, Any]]],
             duration_s: float | None = None) -> None:
@@ -239,7 +245,8 @@ class Node:
     """One service instance on the bus. Use as a context manager; then :meth:`spin`.
 
     With a :class:`Composition`, the node uses the composition's session and stop event
-    (and leaves the session open for the others).
+    (and leaves the session open for the others). With ``bus`` (a
+    :class:`~sims.bus.MemoryBus`), it uses that bus and opens no session.
 
     ``inline=True`` lets samples be handled on Zenoh's thread (see the module's
     docstring): for services whose every action is a handler, timer or ``call_soon``.
@@ -247,7 +254,7 @@ class Node:
     the caller's own steps."""
 
     def __init__(self, settings: Settings, service: str, instance: str,
-                 composition: Composition | None = None, inline: bool = False) -> None:
+                 composition: Composition | None = None, inline: bool = False, bus: Bus | None = None) -> None:
         self.settings = settings
         self.service = service
         self.instance = instance
@@ -272,26 +279,29 @@ class Node:
         self._backoff = 0 if self._inline_budget_ns > 0 else SLOW_STEPS_BACKOFF
         self.queued = 0  # samples that went through the queue rather than inline
         self._failed: BaseException | None = None  # a handler that raised on Zenoh's thread
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: dict[str, Any] = {}
         self._declared: list[Any] = []
         self._timers: list[tuple[float, Callable[[], float | None]]] = []
         self._due: list[float] | None = None
         self._stats_seq = 0
         self._before_stats: list[Callable[[], None]] = []
         self._started = time.monotonic()
-        self.session: zenoh.Session | None = None
+        self.session: zenoh.Session | None = None  # with a Zenoh bus: for tools that need more than the Bus
+        self.bus: Bus | None = bus
+        self._owns_bus = False
 
     # lifecycle -------------------------------------------------------------------
     def __enter__(self) -> Node:
-        if self.composition is not None:
-            assert self.composition.session is not None, "the composition is not open"
-            self.session = self.composition.session
+        if self.bus is not None:
+            pass  # given (in memory): no session
+        elif self.composition is not None:
+            assert self.composition.bus is not None, "the composition is not open"
+            self.session, self.bus = self.composition.session, self.composition.bus
         else:
             zenoh.try_init_log_from_env()
             self.session = zenoh.open(zenoh_config(self.settings, self.service))
-        self._declared.append(
-            self.session.liveliness().declare_token(keys.alive(self.ns, self.service, self.instance))
-        )
+            self.bus, self._owns_bus = ZenohBus(self.session), True
+        self._declared.append(self.bus.declare_token(keys.alive(self.ns, self.service, self.instance)))
         self._stats_pub = self.publisher(keys.stats(self.ns, self.service, self.instance), express=False)
         return self
 
@@ -307,33 +317,40 @@ class Node:
                 pub.undeclare()
             except Exception:
                 pass
-        if self.session is not None and self.composition is None:
-            self.session.close()
+        if self.bus is not None and self._owns_bus:
+            self.bus.close()
+            self.bus = None
         self.session = None
 
     # wiring ----------------------------------------------------------------------
-    def publisher(self, key: str, express: bool = True) -> zenoh.Publisher:
+    def publisher(self, key: str, express: bool = True) -> Any:
         """A publisher for ``key``. Express (no batching): the control loop wants each
         sample on the wire at once, not a batch later."""
         if key not in self._publishers:
-            assert self.session is not None, "publisher() needs an open Node"
-            self._publishers[key] = self.session.declare_publisher(key, express=express)
+            assert self.bus is not None, "publisher() needs an open Node"
+            self._publishers[key] = self.bus.declare_publisher(key, express=express)
         return self._publishers[key]
 
     def publish(self, key: str, message: BaseModel) -> None:
         self.publisher(key).put(encode(message))
         self.published += 1
 
-    def subscribe(self, key: str, model: type[BaseModel], handler: Handler, publish_to: str | None = None) -> None:
-        """Decode what arrives on ``key`` as ``model``, call ``handler`` (inline or on the
-        worker, see the module's docstring), publish its result on ``publish_to``."""
-        assert self.session is not None, "subscribe() needs an open Node"
+    def subscribe(self, key: str, model: type[BaseModel], handler: Callable[[Any], BaseModel | None],
+                  publish_to: str | None = None) -> None:
+        """:meth:`handle` for a handler that needs no arrival time: ``handler(message)``."""
+        self.handle(key, model, lambda message, rx_ns: handler(message), publish_to)
+
+    def handle(self, key: str, model: type[BaseModel], handler: Handler, publish_to: str | None = None) -> None:
+        """Decode what arrives on ``key`` as ``model``, call ``handler(message, rx_ns)``
+        (inline or on the worker, see the module's docstring; ``rx_ns`` is when the
+        sample arrived, wall clock), publish its result on ``publish_to``."""
+        assert self.bus is not None, "handle() needs an open Node"
         lock, work = self._lock, self._work
         if publish_to is not None:
             self.publisher(publish_to)  # declared here, never from Zenoh's thread
 
-        def on_sample(sample: zenoh.Sample) -> None:  # on Zenoh's thread
-            item = (model, handler, publish_to, sample.payload.to_bytes(), time.time_ns())
+        def on_sample(payload: bytes) -> None:  # on Zenoh's thread
+            item = (model, handler, publish_to, payload, time.time_ns())
             if self._pending == 0 and self._backoff == 0 and lock.acquire(blocking=False):
                 try:
                     if self._pending == 0:  # nothing older waits: in order to handle now
@@ -347,8 +364,7 @@ class Node:
                     lock.release()
             self._enqueue(item)
 
-        cb = zenoh.handlers.Callback(on_sample, indirect=False)  # no extra Python thread
-        self._declared.append(self.session.declare_subscriber(key, cb))
+        self._declared.append(self.bus.declare_subscriber(key, on_sample))
 
     def _enqueue(self, item: tuple | Callable[[], None], bounded: bool = True) -> None:
         with self._count_lock:
@@ -360,10 +376,16 @@ class Node:
                 self.queued += 1
         self._queue.put(item)
 
-    def queryable(self, key: str, on_query: Callable[[zenoh.Query], None]) -> None:
+    def queryable(self, key: str, on_query: Callable[[Query], None]) -> None:
         """Answer queries on ``key``. ``on_query`` runs on Zenoh's thread: keep it short."""
-        assert self.session is not None, "queryable() needs an open Node"
-        self._declared.append(self.session.declare_queryable(key, on_query))
+        assert self.bus is not None, "queryable() needs an open Node"
+        self._declared.append(self.bus.declare_queryable(key, on_query))
+
+    def get(self, key: str, on_reply: Callable[[Reply], None], payload: str | bytes | None = None,
+            timeout: float = 1.0) -> None:
+        """Query ``key``; each answer goes to ``on_reply`` (on Zenoh's thread: hand it on)."""
+        assert self.bus is not None, "get() needs an open Node"
+        self.bus.get(key, on_reply, payload=payload, timeout=timeout)
 
     def every(self, period_s: float, fn: Callable[[], float | None]) -> None:
         """Run ``fn`` on the worker thread every ``period_s`` (timers never race handlers).
@@ -381,7 +403,7 @@ class Node:
     # running ---------------------------------------------------------------------
     def _work(self, item: tuple) -> None:
         """Decode and handle one sample; the caller holds ``_lock``."""
-        model, handler, publish_to, payload, self.rx_ns = item
+        model, handler, publish_to, payload, rx_ns = item
         self.received += 1
         try:
             message = decode(payload, model)
@@ -390,7 +412,7 @@ class Node:
             log.debug("dropped a %s: %s", model.__name__, exc)
             return
         t0 = time.perf_counter_ns()
-        out = handler(message)
+        out = handler(message, rx_ns)
         payload = encode(out) if out is not None and publish_to is not None else None
         # the step: handler and encoding, not the put (within one process, a put runs
         # the local subscribers' handlers before it returns)
@@ -491,6 +513,18 @@ def install_signal_handlers(stop: threading.Event) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+
+
+REFIT_NICE = 10
+
+
+def background_priority() -> None:
+    """Lower this thread's CPU priority (Linux: niceness is per thread): background
+    work (a refit) must never take the CPU from the pipeline on the same machine."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), REFIT_NICE)
+    except (OSError, AttributeError):  # not permitted or not Linux: run at normal priority
+        pass
 
 
 def free_port() -> int:

@@ -22,9 +22,10 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from sims.errors import ConfigError
+from sims.topology import NAMES
 
 # the pipeline's services: each is an identity of its own in the router's access control
-SERVICES = ("bridge", "feature-extractor", "intent-estimator", "msf-arbiter", "trainer")
+SERVICES = tuple(sorted(NAMES))
 MONITOR = "monitor"
 
 

@@ -41,10 +41,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+import zenoh
+
 from sims import keys
 from sims.config import Settings
 from sims.errors import ConfigError, ServicesError
-from sims.runtime import install_signal_handlers
+from sims.estimators import available
+from sims.runtime import Composition, install_signal_handlers, zenoh_config
+from sims.topology import impls_of, instances
 
 GRACE_S = 3.0
 RESTART_BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
@@ -90,29 +94,17 @@ class Child:
     reader: threading.Thread | None = None
 
 
-def service_commands(settings: Settings, impls: list[str] | None = None, source: list[str] | None = None,
-                     trainer: bool = False) -> dict[str, list[str]]:
-    impls = list(dict.fromkeys([settings.arbiter_estimator, *(impls or [])]))
-    source = source or ["--source", "sim"]
-    # --source none: no bridge, the kinematics come from elsewhere (sims replay, a bench)
-    cmds: dict[str, list[str]] = {} if source[-1] == "none" else {"bridge": ["bridge", *source]}
-    for arm in settings.arms:
-        cmds[f"feature-extractor-{arm}"] = ["feature-extractor", "--arm", arm]
-        for impl in impls:
-            cmds[f"intent-estimator-{arm}-{impl}"] = ["intent-estimator", "--arm", arm, "--impl", impl]
-    cmds["msf-arbiter"] = ["msf-arbiter"]
-    if trainer:
-        cmds["trainer"] = ["trainer"]
-    return cmds
+def service_commands(settings: Settings, impls: list[str] | None = None, source: str = "sim",
+                     input_path: Path | None = None, trainer: bool = False) -> dict[str, list[str]]:
+    """Each instance's ``sims run`` arguments, from the topology."""
+    return {i.name: i.argv() for i in instances(settings, impls, source, input_path, trainer)}
 
 
 def check_impls(settings: Settings, impls: list[str] | None) -> None:
     """Every estimator asked for is registered (else each of its children would fail
     three times before the supervisor gives up)."""
-    from services.intent_estimator.estimators import available
-
     names = available()
-    unknown = [i for i in dict.fromkeys([settings.arbiter_estimator, *(impls or [])]) if i not in names]
+    unknown = [i for i in impls_of(settings, impls) if i not in names]
     if unknown:
         raise ConfigError(f"setting 'impl': unknown estimator {unknown[0]!r} (available: {', '.join(names)})")
 
@@ -143,10 +135,6 @@ def _port(endpoint: str) -> int | None:
 def check_namespace_free(settings: Settings, wait_s: float = PROBE_S) -> None:
     """Refuse to start a second pipeline where one runs: an arbiter's liveliness token
     in the namespace means two arbiters would publish the MSF."""
-    import zenoh
-
-    from sims.runtime import zenoh_config
-
     found: list[str] = []
     got = threading.Event()
 
@@ -191,19 +179,19 @@ def _last_error(lines: list[str]) -> str | None:
 
 
 class Supervisor:
-    def __init__(self, settings: Settings, impls: list[str] | None = None, source: list[str] | None = None,
-                 trainer: bool = False, check: bool = True) -> None:
+    def __init__(self, settings: Settings, impls: list[str] | None = None, source: str = "sim",
+                 input_path: Path | None = None, trainer: bool = False, check: bool = True) -> None:
         self.settings = settings
         self._impls = impls
         self._check = check
         self._tmp = tempfile.TemporaryDirectory(prefix="sims-up-")
         config = Path(self._tmp.name) / "settings.json"
         config.write_text(settings.model_dump_json(exclude_unset=True))  # unset stays unset: a zenoh config file keeps its say
-        replay = bool(source) and "replay" in (source or [])
         self.children = [
-            Child(name, [sys.executable, "-m", "sims", "run", *cmd, "--config", str(config)],
-                  once=replay and name == "bridge")
-            for name, cmd in service_commands(settings, impls, source, trainer).items()
+            # a replay bridge is done at the end of its recording
+            Child(i.name, [sys.executable, "-m", "sims", "run", *i.argv(), "--config", str(config)],
+                  once=i.kwargs.get("source") == "replay")
+            for i in instances(settings, impls, source, input_path, trainer)
         ]
         self.stop = threading.Event()
         self.gave_up: str | None = None  # the permanent error that stopped everything
@@ -312,31 +300,13 @@ class Supervisor:
 
 def in_process_services(settings: Settings, impls: list[str] | None = None, source: str = "sim",
                         input_path: Path | None = None, trainer: bool = False) -> list[tuple[str, Any, dict]]:
-    """The same services as :func:`service_commands`, as (name, main, kwargs) for a
-    :class:`~sims.runtime.Composition`."""
-    from bridge_dvrk.service import main as bridge
-    from services.feature_extractor.service import main as extractor
-    from services.intent_estimator.service import main as estimator
-    from services.msf_arbiter.service import main as arbiter
-
-    impls = list(dict.fromkeys([settings.arbiter_estimator, *(impls or [])]))
-    out: list[tuple[str, Any, dict]] = [("msf-arbiter", arbiter, {})]
-    for arm in settings.arms:
-        out.append((f"feature-extractor-{arm}", extractor, {"arm": arm}))
-        out += [(f"intent-estimator-{arm}-{i}", estimator, {"arm": arm, "impl": i}) for i in impls]
-    if trainer:
-        from services.trainer.service import main as train
-
-        out.append(("trainer", train, {}))
-    if source != "none":
-        out.append(("bridge", bridge, {"source": source, "input_path": input_path}))
-    return out
+    """The same instances as :func:`service_commands`, as (name, main, kwargs) for a
+    :class:`~sims.runtime.Composition`; the bridge last, so its first frames find the rest."""
+    return [(i.name, i.spec.load(), i.kwargs) for i in reversed(instances(settings, impls, source, input_path, trainer))]
 
 
 def up_in_process(settings: Settings, impls: list[str] | None = None, duration_s: float | None = None,
                   trainer: bool = True, source: str = "sim", input_path: Path | None = None) -> int:
-    from sims.runtime import Composition
-
     check_impls(settings, impls)
     check_endpoints(settings, processes=False)
     check_namespace_free(settings)
@@ -349,10 +319,10 @@ def up_in_process(settings: Settings, impls: list[str] | None = None, duration_s
 
 
 def up(settings: Settings, impls: list[str] | None = None, duration_s: float | None = None,
-       trainer: bool = True, source: list[str] | None = None) -> int:
+       trainer: bool = True, source: str = "sim", input_path: Path | None = None) -> int:
     stop = threading.Event()
     install_signal_handlers(stop)
-    with Supervisor(settings, impls, source=source, trainer=trainer) as sup:
+    with Supervisor(settings, impls, source=source, input_path=input_path, trainer=trainer) as sup:
         names = ", ".join(c.name for c in sup.children)
         print(f"sims up: {len(sup.children)} services ({names}) in namespace {settings.namespace!r}; Ctrl-C stops",
               file=sys.stderr)

@@ -17,6 +17,7 @@ import pytest
 
 from sims.config import Settings, load_settings
 from sims.runtime import free_port  # noqa: F401  (tests import it from here)
+from sims.topology import instances
 
 REPO = Path(__file__).resolve().parent.parent
 JIGSAWS = REPO.parent / "shared" / "data" / "jigsaws" / "kinematics"
@@ -107,6 +108,13 @@ def run_cli(*argv: str, timeout: float = 120, cwd: Path | None = None) -> subpro
     return subprocess.run(
         [sys.executable, "-m", "sims", *argv], capture_output=True, text=True, timeout=timeout, cwd=cwd
     )
+
+
+def pipeline(impls: list[str] | None = None, trainer: bool = False, **overrides) -> list[tuple[str, ...]]:
+    """``sims run`` argv of each service of the pipeline but the bridge (the tests start
+    their own source), from the declared topology (sims/topology.py)."""
+    settings = load_settings(**overrides)
+    return [("run", *i.argv()) for i in instances(settings, impls, source="none", trainer=trainer)]
 
 
 def jigsaws_files() -> list[Path]:

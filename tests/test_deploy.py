@@ -14,6 +14,7 @@ from ruamel.yaml import YAML
 
 from sims.cli import build_parser, settings_from_args
 from sims.config import load_settings
+from sims.topology import instances
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -45,6 +46,23 @@ def test_every_service_command_is_a_valid_sims_command():
         hargs = build_parser().parse_args(health[2:])
         assert hargs.service == args.service and hargs.mine
         assert any(v.endswith(":/etc/sims/sims.toml:ro") for v in svc["volumes"]), name
+
+
+def test_compose_runs_exactly_the_declared_topology():
+    """One container per instance of sims/topology.py, each running that instance's
+    `sims run` command and checked by that service's health: a service added to the
+    table and not to docker-compose.yml (or the other way round) fails here."""
+    services = {n: svc for n, svc in compose()["services"].items() if n != "router"}
+    settings = load_settings(REPO / "deploy" / "sims.toml")
+    expected = sorted(["run", *i.argv(), "--config", "/etc/sims/sims.toml"]
+                      for i in instances(settings, source="sim", trainer=True))
+    commands = {name: [a.replace("${SIMS_SOURCE:-sim}", "sim") for a in svc["command"]]
+                for name, svc in services.items()}
+    assert sorted(commands.values()) == expected
+    for name, argv in commands.items():
+        service = argv[1]
+        assert name.startswith(service), name
+        assert services[name]["healthcheck"]["test"][2:5] == ["health", service, "--mine"], name
 
 
 def test_mounted_settings_and_router_config_load():

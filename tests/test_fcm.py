@@ -11,21 +11,17 @@ import math
 from importlib.metadata import entry_points
 from types import SimpleNamespace
 
-from sims.config import load_settings
-
 import numpy as np
 import pytest
 
-from services.intent_estimator import estimators
-from services.intent_estimator.estimators import (
-    FcmEstimator,
-    FixedEstimator,
-    IntentEstimator,
-    SpeedThresholdEstimator,
-)
-from services.intent_estimator.fcm import fuse, load_model, memberships, memberships_batch, validate_model
+from services.intent_estimator.estimators import FcmEstimator, FixedEstimator, SpeedThresholdEstimator
+from services.intent_estimator.fcm import fuse, memberships, memberships_batch
+from sims import estimators
+from sims.config import load_settings
 from sims.errors import ConfigError, InputError, ModelRejected
+from sims.estimators import IntentEstimator
 from sims.messages import Features, FcmModel, Header, Intent
+from sims.model import load_model, validate_model
 
 C = (0.0, 0.5, 1.0)
 
@@ -316,7 +312,7 @@ def test_registry_create_each(tmp_path):
     _need_entry_points()
     p = tmp_path / "model.json"
     p.write_text(json.dumps(model_dict()))
-    settings = load_settings(model_file=p, speed_thresholds=(0.2, 0.6))
+    settings = load_settings(model_file=p, estimators={"speed": {"thresholds": (0.2, 0.6)}})
     fcm = estimators.create("fcm", settings)
     assert isinstance(fcm, FcmEstimator) and fcm.m == 2.0 and fcm.weights == (1.0, 1.0, 1.0)
     speed = estimators.create("speed", settings)

@@ -31,7 +31,7 @@ from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 from websockets.sync.client import connect
 
-from services.intent_estimator.fcm import load_model
+from sims.model import load_model
 from sims import keys
 from sims.codec import encode
 from sims.config import load_settings

@@ -10,6 +10,8 @@ import pytest
 
 from sims import keys
 from sims.messages import Intent, ModelUpdate
+from sims.model import load_model
+from sims.profiles import save as save_profile
 from sims.runtime import Node
 from tests.conftest import run_cli
 from tests.test_live import Watch
@@ -29,10 +31,7 @@ def test_trainer_refits_and_estimator_swaps_without_a_gap(bus, tmp_path) -> None
         node.subscribe(keys.intent(node.ns, "left", "fcm"), Intent, lambda i: intents.append((time.monotonic(), i)))
         node.subscribe(keys.model(node.ns, "left"), ModelUpdate, models.append)
         # alice needs a first model: the shipped one, saved as her v1
-        from services.intent_estimator.fcm import load_model
-        from services.trainer import profile
-
-        profile.save(tmp_path / "alice", "both", load_model().model_copy(update={"version": 1}))
+        save_profile(tmp_path / "alice", "both", load_model().model_copy(update={"version": 1}))
         bus.start("run", "trainer", *FAST_TRAINER, *profiles)
         bus.start("run", "intent-estimator", "--arm", "left", "--impl", "fcm", *profiles)
         bus.start("run", "feature-extractor", "--arm", "left")
@@ -110,8 +109,6 @@ def test_calibrate_then_train_build_a_profile(bus, tmp_path) -> None:
     assert r.returncode == 0, r.stderr
     first = tmp_path / "bob" / "both-v0001.json"
     assert first.is_file(), r.stdout
-    from services.intent_estimator.fcm import load_model
-
     m = load_model(first)
     assert m.version == 1 and m.provenance["kind"] == "calibration" and m.provenance["msf"] == pytest.approx(0.3)
 

@@ -14,17 +14,11 @@ from sims import keys
 from sims.codec import encode
 from sims.messages import Features, Header, Scale, Stats
 from sims.runtime import Node
-from tests.conftest import Served, jigsaws_files, needs_jigsaws, run_cli
+from tests.conftest import Served, jigsaws_files, needs_jigsaws, pipeline, run_cli
 
 pytestmark = pytest.mark.integration
 
-PIPELINE = [
-    ("run", "feature-extractor", "--arm", "left"),
-    ("run", "feature-extractor", "--arm", "right"),
-    ("run", "intent-estimator", "--arm", "left", "--impl", "fcm"),
-    ("run", "intent-estimator", "--arm", "right", "--impl", "fcm"),
-    ("run", "msf-arbiter"),
-]
+PIPELINE = pipeline()  # extractors, the arbiter's estimators and the arbiter, from sims/topology.py
 
 
 class Watch(Served):

@@ -213,7 +213,7 @@ def test_the_trainer_takes_features_from_one_source_and_answers_the_model_after_
 def test_a_late_estimator_catches_up_one_version_at_a_time(bus) -> None:
     import json
 
-    from services.intent_estimator.fcm import load_model
+    from sims.model import load_model
     from sims.messages import ModelUpdate
 
     shipped = load_model()
@@ -246,7 +246,7 @@ def test_a_late_estimator_catches_up_one_version_at_a_time(bus) -> None:
 def test_a_model_with_weights_5_5_5_works_live_and_gives_the_offline_trace(bus, tmp_path) -> None:
     # before: every Intent had scores above 1, the arbiter dropped each as 'schema' and
     # the MSF sat fail-safe, while `sims offline` wrote scores up to 4.44
-    from services.intent_estimator.fcm import load_model
+    from sims.model import load_model
     from tests.test_live import SAME, read_trace
 
     model = tmp_path / "five.json"
@@ -341,7 +341,7 @@ def test_an_intent_naming_the_other_arm_than_its_key_is_refused(bus) -> None:
 def test_a_model_at_version_1e9_is_refused_and_the_next_version_still_taken(bus) -> None:
     # before: a model published with version 1e9 was taken (its centres pinned the label)
     # and every later refit (version 2, 3, ...) was refused as not newer
-    from services.intent_estimator.fcm import load_model
+    from sims.model import load_model
     from sims.messages import Features, ModelUpdate
 
     shipped = load_model()  # version 1

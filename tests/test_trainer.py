@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from services.intent_estimator.estimators import FcmEstimator, FixedEstimator
-from services.intent_estimator.fcm import validate_model
-from services.intent_estimator.service import Estimating
-from services.trainer import profile
+from sims.model import validate_model
+from services.intent_estimator.swap import Estimating
+from sims import profiles
 from services.trainer.fit import accept, fit_feature, fit_model, refit
 from services.trainer.selection import SequenceBuffer, qcd, select_sequences
 from sims.config import load_settings
@@ -179,10 +179,10 @@ def test_hot_swap_takes_newer_models_for_its_arm_only():
 
 def test_profile_versions_and_latest(tmp_path):
     d = tmp_path / "alice"
-    assert profile.next_version(d) == 1 and profile.latest(d, "left") is None
-    profile.save(d, "both", model(version=1))
-    assert profile.latest(d, "left").version == 1 and profile.latest(d, "right").version == 1
-    profile.save(d, "left", model(version=2))
-    assert profile.latest(d, "left").version == 2 and profile.latest(d, "right").version == 1
-    assert profile.next_version(d) == 3
+    assert profiles.next_version(d) == 1 and profiles.latest(d, "left") is None
+    profiles.save(d, "both", model(version=1))
+    assert profiles.latest(d, "left").version == 1 and profiles.latest(d, "right").version == 1
+    profiles.save(d, "left", model(version=2))
+    assert profiles.latest(d, "left").version == 2 and profiles.latest(d, "right").version == 1
+    assert profiles.next_version(d) == 3
     assert sorted(p.name for p in d.iterdir()) == ["both-v0001.json", "left-v0002.json"]

@@ -16,15 +16,16 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from services.feature_extractor.features import FeatureExtractor
-from services.intent_estimator.estimators import FcmEstimator, IntentEstimator
-from services.intent_estimator.fcm import fuse, load_model, validate_model
-from services.intent_estimator.service import Estimating
-from services.msf_arbiter.ramp import MsfArbiter, RampParams
-from services.msf_arbiter.service import to_scale
+from services.intent_estimator.estimators import FcmEstimator
+from services.intent_estimator.fcm import fuse
+from services.intent_estimator.swap import Estimating
+from services.msf_arbiter.ramp import MsfArbiter, RampParams, to_scale
 from sims.codec import decode, encode
 from sims.config import load_settings
 from sims.errors import ConfigError, DecodeError, InputError, ModelRejected
+from sims.estimators import IntentEstimator, estimate_problem
 from sims.messages import ARMS, ArmKinematics, Features, Header, Intent, KinematicsFrame, ModelUpdate, Scale, Side
+from sims.model import load_model, validate_model
 from sims.offline import Pipeline
 from tests.conftest import run_cli
 
@@ -141,8 +142,6 @@ def test_msf_bounds_up_to_the_ceiling_are_accepted():
     ((None, 2, 0.5), False),
 ])
 def test_estimate_problem(estimate, ok):
-    from services.intent_estimator.estimators import estimate_problem
-
     assert (estimate_problem(estimate) is None) == ok
 
 

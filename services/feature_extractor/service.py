@@ -1,4 +1,9 @@
-"""Feature extractor service: kinematics in, one arm's features out."""
+"""Feature extractor service: kinematics in, one arm's features out.
+
+A frame marked stale is dropped (``stale``): stale input must not look like fresh
+features. The seq and source rule (sims/streams.py) admits frames by their arrival,
+as the arbiter does; what it refuses is dropped under its reason.
+"""
 
 from __future__ import annotations
 
@@ -8,26 +13,40 @@ from services.feature_extractor.features import FeatureExtractor
 from sims import keys
 from sims.config import Settings
 from sims.messages import Features, KinematicsFrame
-from sims.runtime import Composition, Node, instance_name
+from sims.runtime import Composition, Node
+from sims.service import Service, serve
 from sims.streams import announce_second_source
 
 log = logging.getLogger("sims.extractor")
 
 
+class ExtractorService(Service):
+    name = "feature-extractor"
+
+    def __init__(self, settings: Settings, arm: str) -> None:
+        super().__init__()
+        self.arm = arm
+        self.extractor = FeatureExtractor.from_settings(arm, settings)
+        self.ns = settings.namespace
+
+    @property
+    def instance(self) -> str:
+        return self.arm
+
+    def wire(self, node: Node) -> None:
+        node.handle(keys.kinematics(node.ns), KinematicsFrame, self.on_frame, keys.features(node.ns, self.arm))
+
+    def on_frame(self, frame: KinematicsFrame, rx_ns: int) -> Features | None:
+        if frame.stale:
+            self.dropped["stale"] += 1
+            return None
+        refused = self.extractor.admit(frame, rx_ns)
+        if refused is not None:
+            self.dropped[refused] += 1
+            announce_second_source(log, self.name, self.ns, self.extractor.gate.sources, frame.header.source)
+            return None
+        return self.extractor.step(frame)
+
+
 def main(settings: Settings, arm: str, duration_s: float | None = None, composition: Composition | None = None) -> None:
-    extractor = FeatureExtractor.from_settings(arm, settings)
-    with Node(settings, "feature-extractor", instance_name(arm), composition, inline=True) as node:
-
-        def on_frame(frame: KinematicsFrame) -> Features | None:
-            if frame.stale:
-                node.drop("stale")  # stale input must not look like fresh features
-                return None
-            refused = extractor.admit(frame, node.rx_ns)  # by arrival, as the arbiter
-            if refused is not None:
-                node.drop(refused)
-                announce_second_source(log, "feature-extractor", node.ns, extractor.gate.sources, frame.header.source)
-                return None
-            return extractor.step(frame)
-
-        node.subscribe(keys.kinematics(node.ns), KinematicsFrame, on_frame, keys.features(node.ns, arm))
-        node.spin(duration_s)
+    serve(ExtractorService(settings, arm), settings, duration_s, composition)

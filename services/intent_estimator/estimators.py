@@ -1,96 +1,19 @@
-"""Swappable intent estimators: the contract, the registry, the shipped implementations.
-
-Contract (like scikit-learn's estimators): ``__init__`` only stores settings;
-``estimate(f1, f2, f3) -> (scores, label, confidence)`` with scores ordered
-fine, neutral, coarse and label in {0, 1, 2}; ``model_version`` names the model that
-produced the estimate. Pure: no Zenoh, no I/O on the hot path.
-
-An estimate is checked before it leaves (:meth:`IntentEstimator.checked`, the same
-bounds as the Intent message: three scores in [0, 1], a label in {0, 1, 2}, a
-confidence in [0, 1], NaN nowhere), live and offline alike: an estimator that breaks
-the contract has its estimate dropped and counted, not sent for the arbiter to refuse.
-
-Implementations are found by name through the ``sims.estimators`` entry-point group,
-so a lab adds its own in its own package without forking this one.
+"""The shipped intent estimators: ``fcm`` (the paper's), ``speed`` (a speed-threshold
+baseline), ``fixed`` (always neutral: a fixed MSF). The contract they follow and the
+registry are the core's (sims/estimators.py); each is registered in pyproject.toml's
+``sims.estimators`` entry points, as a lab's own would be.
 """
 
 from __future__ import annotations
 
-from importlib.metadata import entry_points
-from typing import ClassVar
+from pydantic import BaseModel, ConfigDict, model_validator
 
-from services.intent_estimator.fcm import fuse, load_model, memberships, validate_model
+from services.intent_estimator.fcm import fuse, memberships
+from sims import profiles
 from sims.errors import ConfigError, ModelRejected
-from sims.messages import Features, FcmModel, Intent
-
-ENTRY_POINT_GROUP = "sims.estimators"
-
-Estimate = tuple[tuple[float, float, float], int, float]
-_REAL = (float, int)
-
-
-def estimate_problem(estimate) -> str | None:  # noqa: ANN001
-    """Why an estimate may not be sent as an Intent (None: it may)."""
-    try:
-        scores, label, confidence = estimate
-        if len(scores) != 3 or not all(isinstance(x, _REAL) and 0.0 <= x <= 1.0 for x in scores):  # NaN fails too
-            return "scores must be three numbers in [0, 1]"
-        if type(label) is not int or label not in (0, 1, 2):  # not a bool, not a float
-            return f"label {label!r} is not 0, 1 or 2"
-        if not isinstance(confidence, _REAL) or not 0.0 <= confidence <= 1.0:
-            return f"confidence {confidence!r} is not in [0, 1]"
-    except (TypeError, ValueError):
-        return "not (scores, label, confidence)"
-    return None
-
-
-class IntentEstimator:
-    """Base class. Subclasses set ``name`` and implement ``estimate``."""
-
-    name: ClassVar[str] = ""
-    model_version: int = 0
-    problem: str | None = None  # why the last estimate was not sent
-
-    def estimate(self, f1: float, f2: float, f3: float) -> tuple[tuple[float, float, float], int, float]:
-        raise NotImplementedError
-
-    def checked(self, f1: float, f2: float, f3: float) -> Estimate | None:
-        """``estimate``, or None when it breaks the contract (``problem`` says how)."""
-        out = self.estimate(f1, f2, f3)
-        self.problem = estimate_problem(out)
-        if self.problem is None and not (type(self.model_version) is int and self.model_version >= 0):
-            self.problem = f"model_version {self.model_version!r} is not an int >= 0"
-        return None if self.problem else out
-
-    def step(self, features: Features) -> Intent | None:
-        """The Intent for ``features``; None when the estimate breaks the contract."""
-        out = self.checked(features.f1, features.f2, features.f3)
-        if out is None:
-            return None
-        scores, label, confidence = out
-        # checked above against the Intent's own bounds: no second validation needed
-        return Intent.model_construct(
-            header=features.header,
-            arm=features.arm,
-            impl=self.name,
-            scores=scores,
-            label=label,
-            confidence=confidence,
-            model_version=self.model_version,
-        )
-
-    def with_model(self, model: FcmModel) -> IntentEstimator | None:
-        """A copy that uses ``model`` (already validated); None if this kind has no model."""
-        return None
-
-    @property
-    def uses_model(self) -> bool:
-        """Whether models on the bus concern this estimator (it overrides ``with_model``)."""
-        return type(self).with_model is not IntentEstimator.with_model
-
-    @classmethod
-    def from_settings(cls, settings, arm: str | None = None) -> IntentEstimator:  # noqa: ANN001
-        return cls()
+from sims.estimators import IntentEstimator, available, create, options  # noqa: F401  (the registry, as before)
+from sims.messages import FcmModel
+from sims.model import load_model, validate_model
 
 
 class FcmEstimator(IntentEstimator):
@@ -124,9 +47,7 @@ class FcmEstimator(IntentEstimator):
     def from_settings(cls, settings, arm: str | None = None) -> FcmEstimator:  # noqa: ANN001
         model = None
         if settings.profile_dir is not None:
-            from services.trainer import profile
-
-            model = profile.latest(settings.profile_dir, arm or "both")
+            model = profiles.latest(settings.profile_dir, arm or "both")
             if model is None:
                 raise ConfigError(
                     f"setting 'user': no model in {settings.profile_dir} (run `sims calibrate --user {settings.user}`)"
@@ -137,10 +58,25 @@ class FcmEstimator(IntentEstimator):
             raise ConfigError(f"settings 'm'/'weights' with the model: {exc}") from None
 
 
+class SpeedOptions(BaseModel):
+    """``[estimators.speed]``: the f1 thresholds, fine < a <= neutral < b <= coarse."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    thresholds: tuple[float, float] = (0.1, 0.5)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SpeedOptions:
+        a, b = self.thresholds
+        if not 0 <= a < b <= 1:
+            raise ValueError("thresholds must satisfy 0 <= a < b <= 1")
+        return self
+
+
 class SpeedThresholdEstimator(IntentEstimator):
     """Baseline: speed alone, two thresholds on f1; crisp, confidence 1."""
 
     name = "speed"
+    Options = SpeedOptions
 
     def __init__(self, thresholds: tuple[float, float] = (0.1, 0.5)) -> None:
         self.thresholds = thresholds
@@ -154,7 +90,7 @@ class SpeedThresholdEstimator(IntentEstimator):
 
     @classmethod
     def from_settings(cls, settings, arm: str | None = None) -> SpeedThresholdEstimator:  # noqa: ANN001
-        return cls(tuple(settings.speed_thresholds))
+        return cls(options(settings, cls.name).thresholds)
 
 
 class FixedEstimator(IntentEstimator):
@@ -164,18 +100,3 @@ class FixedEstimator(IntentEstimator):
 
     def estimate(self, f1: float, f2: float, f3: float):  # noqa: ANN201
         return (0.0, 1.0, 0.0), 1, 1.0
-
-
-def available() -> list[str]:
-    return sorted(ep.name for ep in entry_points(group=ENTRY_POINT_GROUP))
-
-
-def create(name: str, settings, arm: str | None = None) -> IntentEstimator:  # noqa: ANN001
-    """Build the estimator registered under ``name``; imports it only when chosen."""
-    matches = entry_points(group=ENTRY_POINT_GROUP, name=name)
-    if not matches:
-        raise ConfigError(f"setting 'impl': unknown estimator {name!r} (available: {', '.join(available())})")
-    cls = next(iter(matches)).load()
-    if not (isinstance(cls, type) and issubclass(cls, IntentEstimator)):
-        raise ConfigError(f"estimator {name!r} does not implement IntentEstimator")
-    return cls.from_settings(settings, arm)

@@ -18,18 +18,12 @@ changes neither the label nor the confidence.
 
 from __future__ import annotations
 
-import json
 import math
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
-from pydantic import ValidationError
 
-from sims.errors import InputError, ModelRejected
-from sims.messages import FcmModel
-
-FEATURES = ("f1", "f2", "f3")
+# the model store is the core's (sims/model.py); named here too for this module's readers
+from sims.model import FEATURES, load_model, validate_model  # noqa: F401
 
 
 def memberships(x: float, centers: tuple[float, float, float], m: float) -> tuple[float, float, float]:
@@ -98,44 +92,3 @@ def fuse(
     if scores[2] > scores[label]:
         label = 2
     return scores, label, scores[label]
-
-
-def validate_model(data: dict | FcmModel) -> FcmModel:
-    """Shape, finite, ordered, distinct centres; else ModelRejected with the reason."""
-    if isinstance(data, FcmModel):
-        data = dict(data)  # fields as they are: a model built unvalidated must be checked, not trusted
-    try:
-        model = FcmModel.model_validate(data)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        raise ModelRejected(f"{where or 'model'}: {first['msg'].removeprefix('Value error, ')}") from None
-    for name in FEATURES:
-        if not all(math.isfinite(c) for c in model.centers[name]):
-            raise ModelRejected(f"centers.{name}: not finite")
-    return model
-
-
-def load_model(path: Path | str | None = None) -> FcmModel:
-    """A model file (format in docs/architecture.md), or the one shipped in the package."""
-    try:
-        if path is None:
-            text = resources.files("sims").joinpath("data/default_model.json").read_text()
-        else:
-            text = Path(path).read_text()
-    except OSError as exc:
-        raise InputError(f"cannot read model file {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise InputError(f"model file {path}: not JSON (byte {exc.start} is not UTF-8)") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"model file {path}: not JSON ({exc.msg}, line {exc.lineno})") from None
-    except RecursionError:
-        raise InputError(f"model file {path}: nested too deeply to be a model") from None
-    except ValueError as exc:  # a number of more digits than Python converts
-        raise InputError(f"model file {path}: not a model ({exc})") from None
-    try:
-        return validate_model(data)
-    except ModelRejected as exc:
-        raise InputError(f"model file {path}: {exc}") from None

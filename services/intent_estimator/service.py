@@ -1,17 +1,12 @@
 """Intent estimator service: one arm's features in, its intent out (one implementation).
 
-Models hot-swap: a model published on ``sims/{ns}/model/{arm}`` is validated again and
-replaces the current one between two samples (the swap runs on the same worker thread
-as estimation, so no sample sees half a model); a rejected one is counted and the last
-good model stays. A model is taken only as the next version of the current one (the
-trainer numbers each arm's models one by one): a model far ahead (version 1e9) is
-refused (``model_version``), so one message can neither take over nor lock out the
-trainer's later refits. At start the estimator asks the model key's queryable (the
-trainer) for the model after its own, and after each one it gets, the next, so a late
-or restarted estimator catches up at once, one version at a time, without a refit.
-
-An estimate that breaks the estimator contract is dropped (``invalid_estimate``, logged
-once), never sent.
+Models hot-swap (services/intent_estimator/swap.py has the rule): a model on
+``sims/{ns}/model/{arm}`` replaces the current one between two samples, on the thread
+that estimates. At start the estimator asks the model key's queryable (the trainer)
+for the model after its own, and after each one it gets, the next: a late or
+restarted estimator catches up at once, one version at a time, without a refit.
+An estimate that breaks the estimator contract is dropped (``invalid_estimate``,
+logged once), never sent.
 """
 
 from __future__ import annotations
@@ -20,134 +15,103 @@ import json
 import logging
 import math
 
-from services.intent_estimator.estimators import IntentEstimator, create
-from services.intent_estimator.fcm import validate_model
+from services.intent_estimator.swap import Estimating
 from sims import keys
+from sims.bus import Reply
 from sims.codec import decode
 from sims.config import Settings
-from sims.errors import DecodeError, ModelRejected
+from sims.errors import DecodeError
+from sims.estimators import create
 from sims.messages import LABELS, Features, Intent, ModelUpdate
-from sims.runtime import Composition, Node, instance_name
+from sims.runtime import Composition, Node
+from sims.service import Service, serve
 
 log = logging.getLogger("sims.estimator")
 
+ASKS = 3  # the trainer asked at start and twice more, in case it was not yet discovered
+ASK_PERIOD_S = 0.3
 
-class Estimating:
-    """The current estimator of one arm, and the model swap rule."""
 
-    def __init__(self, estimator: IntentEstimator, arm: str) -> None:
-        self.estimator = estimator
-        self.arm = arm
-        self.swaps = 0
-        self.rejected = 0
-        self.reason: str | None = None  # why the last offer was refused, if it was counted
-        self._warned_version = False
+class EstimatorService(Service):
+    name = "intent-estimator"
 
-    def offer(self, update: ModelUpdate) -> bool:
-        """Swap to the update's model if it is for this arm, the next version (current
-        + 1) and valid. An older or the same version is ignored (the trainer's answer
-        at start may be the model in use); one further ahead is refused and counted."""
-        self.reason = None
-        current = self.estimator.model_version
-        version = update.model.version
-        if update.arm != self.arm or version <= current or not self.estimator.uses_model:
-            return False
-        if version != current + 1:
-            self.rejected += 1
-            self.reason = "model_version"
-            if not self._warned_version:  # one line, not one per spoofed message
-                self._warned_version = True
-                log.warning("estimator %s: model v%d refused: the next version is v%d", self.arm, version, current + 1)
-            return False
+    def __init__(self, settings: Settings, arm: str, impl: str) -> None:
+        super().__init__()
+        self.arm, self.impl = arm, impl
+        self.state = Estimating(create(impl, settings, arm), arm)
+        self.estimated = 0
+        self.last: Intent | None = None
+        self.asks = 0
+        self._warned = False
+        self.node: Node | None = None
+
+    @property
+    def instance(self) -> str:
+        return f"{self.arm}-{self.impl}"
+
+    def wire(self, node: Node) -> None:
+        self.node, ns = node, node.ns
+        node.handle(keys.model(ns, self.arm), ModelUpdate, self.on_model)
+        self.ask()
+        node.every(ASK_PERIOD_S, self.ask)
+        node.handle(keys.features(ns, self.arm), Features, self.on_features, keys.intent(ns, self.arm, self.impl))
+
+    def on_features(self, f: Features, rx_ns: int) -> Intent | None:
+        if f.arm != self.arm:
+            self.dropped["wrong_arm"] += 1
+            return None
+        intent = self.state.estimator.step(f)
+        if intent is None:
+            self.dropped["invalid_estimate"] += 1
+            if not self._warned:
+                self._warned = True
+                log.error("estimator %s/%s: an estimate not sent: %s", self.arm, self.impl, self.state.estimator.problem)
+            return None
+        self.last = intent
+        self.estimated += 1
+        return intent
+
+    def on_model(self, update: ModelUpdate, rx_ns: int, answered: bool = False) -> None:
+        swapped = self.state.offer(update)
+        if self.state.reason is not None:
+            self.dropped[self.state.reason] += 1
+        if swapped and answered:
+            self.ask_next()  # the trainer may hold a newer one still: catch up
+
+    def on_reply(self, reply: Reply) -> None:  # on the bus's thread: hand over to the worker
+        if reply.ok is None:
+            return
+        assert self.node is not None
         try:
-            swapped = self.estimator.with_model(validate_model(update.model))
-        except ModelRejected as exc:
-            self.rejected += 1
-            self.reason = "model_rejected"
-            log.warning("estimator %s: model v%d rejected: %s", self.arm, version, exc)
-            return False
-        if swapped is None:
-            return False
-        self.estimator = swapped
-        self.swaps += 1
-        log.info("estimator %s: now on model v%d", self.arm, version)
-        return True
+            update = decode(reply.ok, ModelUpdate)
+        except DecodeError as exc:
+            reason = exc.reason
+            self.node.call_soon(lambda: self.dropped.update((reason,)))
+            return
+        self.node.call_soon(lambda: self.on_model(update, 0, answered=True))
+
+    def ask_next(self) -> None:
+        """The model after ours: the trainer answers with exactly that one, if it has it."""
+        assert self.node is not None
+        after = json.dumps({"after": self.state.estimator.model_version})
+        self.node.get(keys.model(self.node.ns, self.arm), self.on_reply, payload=after, timeout=1.0)
+
+    def ask(self) -> float | None:
+        if self.asks >= ASKS:
+            return math.inf  # asked enough: this timer need not wake again
+        self.asks += 1
+        self.ask_next()
+        return None
+
+    def report(self) -> dict:
+        e = self.state.estimator
+        out = dict(arm=self.arm, impl=self.impl, model_version=e.model_version, model_swaps=self.state.swaps,
+                   models_rejected=self.state.rejected, features=self.estimated)
+        if self.last is not None:
+            out.update(label=LABELS[self.last.label], confidence=round(self.last.confidence, 3))
+        return out
 
 
 def main(settings: Settings, arm: str, impl: str, duration_s: float | None = None,
          composition: Composition | None = None) -> None:
-    state = Estimating(create(impl, settings, arm), arm)
-    with Node(settings, "intent-estimator", instance_name(f"{arm}-{impl}"), composition, inline=True) as node:
-        ns = node.ns
-
-        def note() -> None:
-            node.extra.update(arm=arm, impl=impl, model_version=state.estimator.model_version,
-                              model_swaps=state.swaps, models_rejected=state.rejected)
-
-        last: list[Intent] = []
-        estimated = [0]
-
-        warned = [False]
-
-        def on_features(features: Features) -> Intent | None:
-            if features.arm != arm:
-                node.drop("wrong_arm")
-                return None
-            intent = state.estimator.step(features)
-            if intent is None:
-                node.drop("invalid_estimate")
-                if not warned[0]:
-                    warned[0] = True
-                    log.error("estimator %s/%s: an estimate not sent: %s", arm, impl, state.estimator.problem)
-                return None
-            last[:] = [intent]
-            estimated[0] += 1
-            return intent
-
-        def report() -> None:  # once a stats period, not per sample
-            if last:
-                node.extra.update(label=LABELS[last[0].label], confidence=round(last[0].confidence, 3))
-            node.extra["features"] = estimated[0]
-
-        def on_model(update: ModelUpdate, answered: bool = False) -> None:
-            swapped = state.offer(update)
-            if state.reason is not None:
-                node.drop(state.reason)
-            note()
-            if swapped and answered:
-                ask_next()  # the trainer may hold a newer one still: catch up
-
-        node.subscribe(keys.model(ns, arm), ModelUpdate, on_model)
-
-        def on_reply(reply) -> None:  # noqa: ANN001  (Zenoh's thread: hand over)
-            if reply.ok is None:
-                return
-            try:
-                update = decode(reply.ok.payload.to_bytes(), ModelUpdate)
-            except DecodeError as exc:
-                reason = exc.reason  # the name `exc` is gone once this block ends
-                node.call_soon(lambda: node.drop(reason))
-                return
-            node.call_soon(lambda: on_model(update, answered=True))
-
-        def ask_next() -> None:
-            # the model after ours: the trainer answers with exactly that one, if it has it
-            after = json.dumps({"after": state.estimator.model_version})
-            node.session.get(keys.model(ns, arm), on_reply, payload=after, timeout=1.0)
-
-        # the model after ours, now: whoever serves the model key (the trainer) answers.
-        # Asked again shortly after, in case the trainer was not yet discovered.
-        asks = iter((0, 1, 2))
-
-        def ask() -> float | None:
-            if next(asks, None) is None:
-                return math.inf  # asked enough: this timer need not wake again
-            ask_next()
-            return None
-
-        ask()
-        node.every(0.3, ask)
-        node.before_stats(report)
-        note()
-        node.subscribe(keys.features(ns, arm), Features, on_features, keys.intent(ns, arm, impl))
-        node.spin(duration_s)
+    serve(EstimatorService(settings, arm, impl), settings, duration_s, composition)

@@ -18,18 +18,27 @@ Seq and source (``sims/streams.py`` states the rule): the arbiter follows one so
 each arm's intents must come in seq order. An arm that was stale, or whose source
 restarted its count (a seq far below the last), starts afresh; a second source while
 the followed one is fresh, a seq far above the last, a duplicate or an intent out of
-order is refused, and never moves the MSF. ``reason`` names the last refusal.
+order is refused, and never moves the MSF. ``reason`` names the last refusal,
+``refused`` says whether the last update was one.
+
+Beside it: :func:`to_scale` (an output as the Scale message) and
+:class:`EstimatorChoice` (which estimator drives the MSF, and the request that switches it).
 """
 
 from __future__ import annotations
 
+import json
+import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
 
+from sims.estimators import available
+from sims.messages import SCHEMA_VERSION, Header, Scale
 from sims.streams import OUT_OF_ORDER, RESTART, SECOND_SOURCE, SEQ_JUMP, SourceGate, seq_verdict
 
 ARMS = ("left", "right")
+log = logging.getLogger("sims.arbiter")
 HISTORY = 64  # frames an arm's intents may run ahead of the other's
 STALE_MARGIN_S = 0.001  # next_tick_s: wake this long after the deadline, so it has passed
 FINE, NEUTRAL, COARSE = 0, 1, 2
@@ -116,6 +125,7 @@ class MsfArbiter:
         self._base: tuple[int, int | None, float] = (-1, None, self.msf)
         self.rejected = 0
         self.reason: str | None = None  # why the last rejected intent was rejected
+        self.refused = False  # whether the last update's intent was refused (reason says why)
         self.sources = SourceGate(p.stale_timeout_s)
 
     @property
@@ -125,6 +135,7 @@ class MsfArbiter:
     def _reject(self, reason: str) -> None:
         self.rejected += 1
         self.reason = reason
+        self.refused = True
 
     def _clamp(self, x: float) -> float:
         p = self.params
@@ -138,6 +149,7 @@ class MsfArbiter:
                source: str = "") -> Output | None:
         """Apply one intent; return the new output once every fresh arm has reached ``seq``."""
         p = self.params
+        self.refused = False
         state = self.arms.get(arm)
         if state is None or label not in (FINE, NEUTRAL, COARSE) or not math.isfinite(confidence):
             self._reject(INVALID)
@@ -235,3 +247,45 @@ class MsfArbiter:
 
     def _output(self, seq: int, stamp_ns: int, failsafe: bool) -> Output:
         return Output(seq, stamp_ns, self.msf, self.arms["left"].msf, self.arms["right"].msf, failsafe, self.source)
+
+
+def to_scale(out: Output) -> Scale:
+    """The Scale message of an output: the arbiter's own bounded, finite output, so
+    built without a second validation."""
+    return Scale.model_construct(
+        header=Header.model_construct(seq=out.seq, stamp_ns=out.stamp_ns, schema_version=SCHEMA_VERSION,
+                                      source=out.source),
+        msf=out.msf,
+        msf_left=out.msf_left,
+        msf_right=out.msf_right,
+        failsafe=out.failsafe,
+    )
+
+
+class EstimatorChoice:
+    """Which estimator drives the MSF; switched from the bus's thread, read by the
+    worker (one attribute assignment: atomic)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.switches = 0
+
+    def request(self, payload: bytes) -> tuple[bool, str]:
+        """A ``{"estimator": NAME}`` request: (ok, the estimator now followed | the error)."""
+        try:
+            request = json.loads(payload or b"{}")
+        except json.JSONDecodeError:
+            return False, "request is not JSON"
+        if not isinstance(request, dict) or set(request) - {"estimator"}:
+            return False, 'expected {"estimator": NAME}'
+        name = request.get("estimator")
+        if name is None:
+            return True, self.name
+        names = available()
+        if name not in names:
+            return False, f"unknown estimator {name!r} (available: {', '.join(names)})"
+        if name != self.name:
+            log.warning("arbiter: estimator %s -> %s", self.name, name)
+            self.name = name
+            self.switches += 1
+        return True, self.name

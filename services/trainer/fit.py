@@ -11,8 +11,9 @@ from typing import Any
 import numpy as np
 import skfuzzy
 
-from services.intent_estimator.fcm import FEATURES, validate_model
-from sims.messages import FcmModel
+from services.trainer.selection import select_sequences
+from sims.errors import ModelRejected
+from sims.model import FEATURES, FIT_M, FIT_WEIGHTS, FcmModel, fit_defaults, validate_model
 
 
 def fit_feature(x: np.ndarray, m: float = 2.0, seed: int = 0, error: float = 1e-6, maxiter: int = 1000) -> tuple[tuple[float, float, float], float]:
@@ -25,8 +26,8 @@ def fit_feature(x: np.ndarray, m: float = 2.0, seed: int = 0, error: float = 1e-
 
 def fit_model(
     features: np.ndarray,
-    m: float = 2.0,
-    weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    m: float = FIT_M,
+    weights: tuple[float, float, float] = FIT_WEIGHTS,
     version: int = 1,
     seed: int = 0,
     provenance: dict[str, Any] | None = None,
@@ -46,8 +47,6 @@ def accept(model: FcmModel, min_fpc: float = 0.5, min_separation: float = 1e-3) 
     """The trainer's acceptance test on top of validate_model: every feature's fuzzy
     partition coefficient at least ``min_fpc`` (a clear partition, not mush) and its
     centres at least ``min_separation`` apart. Raises ModelRejected."""
-    from sims.errors import ModelRejected
-
     model = validate_model(model)
     fpc = model.provenance.get("fpc", {})
     for name in FEATURES:
@@ -61,15 +60,14 @@ def accept(model: FcmModel, min_fpc: float = 0.5, min_separation: float = 1e-3) 
 
 def refit(sequences: list[np.ndarray], settings, version: int, provenance: dict[str, Any] | None = None) -> FcmModel:  # noqa: ANN001
     """Fit on the sequences chosen by the newest-M-plus-retained-fraction rule; accept."""
-    from services.trainer.selection import select_sequences
-
     t = settings.trainer
+    m, weights = fit_defaults(settings)
     chosen = select_sequences(len(sequences), t.newest, t.retain_fraction)
     data = np.concatenate([sequences[i] for i in chosen])
     model = fit_model(
         data,
-        m=settings.m or 2.0,
-        weights=tuple(settings.weights or (1.0, 1.0, 1.0)),
+        m=m,
+        weights=weights,
         version=version,
         seed=t.seed,
         provenance={"sequences": [int(i) for i in chosen], "of": len(sequences), **(provenance or {})},

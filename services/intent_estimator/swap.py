@@ -1,0 +1,60 @@
+"""The estimator's model swap rule (pure): which model offered on the bus replaces the
+current one. A model is taken only as the next version of the current one (the
+trainer numbers each arm's models one by one): a model far ahead (version 1e9) is
+refused (``model_version``), so one message can neither take over nor lock out the
+trainer's later refits; a model that fails validation is refused (``model_rejected``)
+and the last good one stays.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from sims.errors import ModelRejected
+from sims.estimators import IntentEstimator
+from sims.messages import ModelUpdate
+from sims.model import validate_model
+
+log = logging.getLogger("sims.estimator")
+
+
+class Estimating:
+    """The current estimator of one arm, and the model swap rule."""
+
+    def __init__(self, estimator: IntentEstimator, arm: str) -> None:
+        self.estimator = estimator
+        self.arm = arm
+        self.swaps = 0
+        self.rejected = 0
+        self.reason: str | None = None  # why the last offer was refused, if it was counted
+        self._warned_version = False
+
+    def offer(self, update: ModelUpdate) -> bool:
+        """Swap to the update's model if it is for this arm, the next version (current
+        + 1) and valid. An older or the same version is ignored (the trainer's answer
+        at start may be the model in use); one further ahead is refused and counted."""
+        self.reason = None
+        current = self.estimator.model_version
+        version = update.model.version
+        if update.arm != self.arm or version <= current or not self.estimator.uses_model:
+            return False
+        if version != current + 1:
+            self.rejected += 1
+            self.reason = "model_version"
+            if not self._warned_version:  # one line, not one per spoofed message
+                self._warned_version = True
+                log.warning("estimator %s: model v%d refused: the next version is v%d", self.arm, version, current + 1)
+            return False
+        try:
+            swapped = self.estimator.with_model(validate_model(update.model))
+        except ModelRejected as exc:
+            self.rejected += 1
+            self.reason = "model_rejected"
+            log.warning("estimator %s: model v%d rejected: %s", self.arm, version, exc)
+            return False
+        if swapped is None:
+            return False
+        self.estimator = swapped
+        self.swaps += 1
+        log.info("estimator %s: now on model v%d", self.arm, version)
+        return True

@@ -1,0 +1,136 @@
+"""The pipeline's services, declared once.
+
+Every launcher reads this table: ``sims run`` (its subcommands and their flags),
+``sims up`` (the children's argv, and ``--in-process``'s composition), the tests'
+pipeline (tests/test_live.py and the others that start it), the secure profile's
+identities, and the check of docker-compose.yml (tests/test_deploy.py). Adding a
+service is one :class:`ServiceSpec` in :data:`SERVICES`.
+
+A spec names its ``main`` as ``"module:function"`` (imported only when the service
+runs), called as ``main(settings, **kwargs, duration_s=..., composition=...)``; its
+``args`` are the flags of ``sims run NAME`` and become the keyword arguments of main;
+``per`` says how many instances ``sims up`` starts: one; one per arm; one per arm and
+estimator implementation; or ``source``: one for ``sims up --source`` (given its
+``source`` and ``input_path``), none with ``--source none``. ``name`` is also the service's name on the bus (its
+liveliness token ``sims/{ns}/alive/{name}/...`` and stats key), hence its health check
+``sims health NAME``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+ARM_CHOICES = ("left", "right")
+SOURCES = ("sim", "replay", "rmw_zenoh", "ros2dds")  # the bridge's
+ROBOT_HELP = "the robot PC's Zenoh router for rmw_zenoh/ros2dds (dvrk.endpoint; default tcp/127.0.0.1:7447)"
+
+
+@dataclass(frozen=True)
+class Arg:
+    """One flag of ``sims run NAME``; ``kwarg``: passed to main as ``dest`` (else it
+    is a setting, read by the CLI's settings_from_args)."""
+
+    flag: str
+    dest: str
+    options: dict[str, Any] = field(default_factory=dict)
+    kwarg: bool = True
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    main: str  # "module:function"
+    help: str
+    args: tuple[Arg, ...] = ()
+    per: Literal["one", "source", "arm", "arm_impl"] = "one"
+    optional: bool = False  # sims up starts it only when asked (the trainer: --no-trainer turns it off)
+
+    def load(self) -> Callable[..., None]:
+        module, _, function = self.main.partition(":")
+        return getattr(importlib.import_module(module), function)
+
+
+SERVICES: tuple[ServiceSpec, ...] = (
+    ServiceSpec("bridge", "bridge_dvrk.service:main", "the dVRK bridge: a source's frames out, the MSF to the robot", (
+        Arg("--source", "source", {"default": "sim", "choices": SOURCES}),
+        Arg("--input", "input_path", {"type": Path, "help": "recording for --source replay (JIGSAWS .txt, .kin or .mcap)"}),
+        Arg("--robot", "robot", {"metavar": "ENDPOINT", "help": ROBOT_HELP}, kwarg=False),
+    ), per="source"),
+    ServiceSpec("feature-extractor", "services.feature_extractor.service:main", "one arm's features from the kinematics",
+                (Arg("--arm", "arm", {"required": True, "choices": ARM_CHOICES}),), per="arm"),
+    ServiceSpec("intent-estimator", "services.intent_estimator.service:main", "one arm's intent, one implementation", (
+        Arg("--arm", "arm", {"required": True, "choices": ARM_CHOICES}),
+        Arg("--impl", "impl", {"default": "fcm", "help": "estimator implementation (fcm, speed, fixed, ...)"}),
+    ), per="arm_impl"),
+    ServiceSpec("msf-arbiter", "services.msf_arbiter.service:main", "the MSF from both arms' intents"),
+    ServiceSpec("trainer", "services.trainer.service:main", "online refits, hot-swapped into the estimators",
+                optional=True),
+)
+
+BY_NAME = {s.name: s for s in SERVICES}
+NAMES = tuple(BY_NAME)
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One process (or thread, in-process) of ``sims up``."""
+
+    name: str  # e.g. intent-estimator-left-fcm
+    spec: ServiceSpec
+    kwargs: dict[str, Any]
+
+    def argv(self) -> list[str]:
+        """``sims run`` arguments that start this instance."""
+        out = [self.spec.name]
+        for a in self.spec.args:
+            value = self.kwargs.get(a.dest)
+            if a.kwarg and value is not None:
+                out += [a.flag, str(value)]
+        return out
+
+
+def impls_of(settings, impls: list[str] | None = None) -> list[str]:  # noqa: ANN001
+    """The estimator implementations to run: the arbiter's first, then the others, once each."""
+    return list(dict.fromkeys([settings.arbiter_estimator, *(impls or [])]))
+
+
+def instances(settings, impls: list[str] | None = None, source: str = "sim",  # noqa: ANN001
+              input_path: Path | None = None, trainer: bool = False) -> list[Instance]:
+    """Every instance ``sims up`` runs, in the table's order. ``source="none"``: no
+    bridge (the kinematics come from elsewhere: sims replay, a bench)."""
+    out: list[Instance] = []
+    for spec in SERVICES:
+        if (spec.per == "source" and source == "none") or (spec.optional and not trainer):
+            continue
+        if spec.per == "one":
+            out.append(Instance(spec.name, spec, {}))
+        elif spec.per == "source":
+            kwargs = {"source": source} if input_path is None else {"source": source, "input_path": input_path}
+            out.append(Instance(spec.name, spec, kwargs))
+        for arm in settings.arms if spec.per in ("arm", "arm_impl") else ():
+            if spec.per == "arm":
+                out.append(Instance(f"{spec.name}-{arm}", spec, {"arm": arm}))
+            else:
+                out += [Instance(f"{spec.name}-{arm}-{i}", spec, {"arm": arm, "impl": i}) for i in impls_of(settings, impls)]
+    return out
+
+
+def add_run_parsers(subparsers, common: Callable[[Any], None]) -> None:  # noqa: ANN001
+    """``sims run NAME`` for every service, with its flags and the common ones."""
+    for spec in SERVICES:
+        p = subparsers.add_parser(spec.name, help=f"run the {spec.name}: {spec.help}")
+        for a in spec.args:
+            p.add_argument(a.flag, dest=a.dest, **a.options)
+        p.add_argument("--duration", type=float, help="stop after this many seconds")
+        common(p)
+
+
+def run(args, settings) -> None:  # noqa: ANN001
+    """Run the service ``sims run`` was given, with its flags as keyword arguments."""
+    spec = BY_NAME[args.service]
+    kwargs = {a.dest: getattr(args, a.dest) for a in spec.args if a.kwarg}
+    spec.load()(settings, **kwargs, duration_s=args.duration)
