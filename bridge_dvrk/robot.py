@@ -157,6 +157,8 @@ class RobotLink:
         self.cdr: Cdr | None = None
         self.scheme: Scheme | None = None
         self.outputs: list[tuple[Topic, zenoh.Publisher, bytes]] = []
+        self.results: dict[tuple[str, str | None], tuple[Topic, zenoh.Publisher, bytes]] = {}
+        self._result_seq: dict[str, int] = {}
         self.session: zenoh.Session | None = None
         self._zid = ""
         self._config = robot_zenoh_config(d)  # a bad config fails before anything starts
@@ -261,7 +263,9 @@ class RobotLink:
             self._held.append(self.session.liveliness().declare_token(token))
         self.outputs = [(t, self.session.declare_publisher(self.scheme.data_key(t), express=True),
                          publisher_gid(self._zid, t)) for t in self.topics.set_scale]
-        self._held += [pub for _, pub, _ in self.outputs]
+        self.results = {(t.role, t.arm): (t, self.session.declare_publisher(self.scheme.data_key(t), express=True),
+                                          publisher_gid(self._zid, t)) for t in self.topics.results}
+        self._held += [pub for _, pub, _ in self.outputs] + [pub for _, pub, _ in self.results.values()]
         self.state.declared = True
         log.info("subscribed to %d robot topics; set_scale to %s", len(self.topics.inputs),
                  ", ".join(t.name for t in self.topics.set_scale))
@@ -294,3 +298,14 @@ class RobotLink:
     def put(self, topic: Topic, publisher: zenoh.Publisher, gid: bytes, payload: bytes, seq: int) -> None:
         assert self.scheme is not None
         publisher.put(payload, attachment=self.scheme.attachment(seq, time.time_ns(), gid))
+
+    def publish_result(self, role: str, arm: str | None, payload: bytes) -> bool:
+        """One of SIMS's results on the robot's ROS graph (``/sims/...``), numbered per
+        publisher as rmw_zenoh numbers its samples; False while not declared."""
+        entry = self.results.get((role, arm))
+        if entry is None:
+            return False
+        topic, publisher, gid = entry
+        self._result_seq[topic.name] = seq = self._result_seq.get(topic.name, 0) + 1
+        self.put(topic, publisher, gid, payload, seq)
+        return True

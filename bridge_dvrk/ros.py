@@ -42,8 +42,13 @@ JOY = "sensor_msgs/msg/Joy"
 BOOL = "std_msgs/msg/Bool"
 FLOAT64 = "std_msgs/msg/Float64"
 JOINT_STATE = "sensor_msgs/msg/JointState"
+FLOAT64_ARRAY = "std_msgs/msg/Float64MultiArray"
+STRING = "std_msgs/msg/String"
+# SIMS's results as ROS topics (see results_topics)
+RESULTS_PREFIX = "/sims"
 
-Role = Literal["pose", "twist", "gripper", "clutch", "following", "scale", "console_scale", "set_scale"]
+Role = Literal["pose", "twist", "gripper", "clutch", "following", "scale", "console_scale", "set_scale",
+               "msf", "arm_msf", "intent", "label"]
 SideName = Literal["leader", "follower"]
 # event topics: published on change only, by TRANSIENT_LOCAL (latched) publishers, so a
 # subscriber that starts later must ask the publisher's cache for the current state
@@ -51,6 +56,7 @@ LATCHED: frozenset[str] = frozenset({"clutch", "following", "scale", "console_sc
 # stream topics carry a header stamp; dVRK 2.4 sets it to zero when the data is invalid
 STAMPED: frozenset[str] = frozenset({"pose", "twist", "gripper"})
 
+INTENT_LAYOUT = "label_confidence_fine_neutral_coarse"  # the intent array's one dimension
 ADMIN_SPACE = "@ros2_lv"
 # rmw_zenoh on Humble has no type hashes and puts this in their place
 HUMBLE_TYPE_HASH = "TypeHashNotSupported"
@@ -76,10 +82,26 @@ class Topic:
         return self.role in LATCHED
 
 
+def results_topics() -> tuple[Topic, ...]:
+    """SIMS's results as ROS 2 topics: ``/sims/msf`` (the applied MSF, std_msgs/Float64),
+    ``/sims/{arm}/msf`` (each arm's), ``/sims/{arm}/intent`` (std_msgs/Float64MultiArray:
+    [label (0 fine, 1 neutral, 2 coarse), confidence, membership fine, neutral, coarse];
+    a standard type that ros2 topic echo, ros2 bag record, PlotJuggler and rqt_plot read
+    with nothing to install on the robot PC) and ``/sims/{arm}/label`` (std_msgs/String,
+    the label's name)."""
+    out = [Topic(f"{RESULTS_PREFIX}/msf", FLOAT64, "msf")]
+    for arm in ("left", "right"):
+        out += [Topic(f"{RESULTS_PREFIX}/{arm}/msf", FLOAT64, "arm_msf", arm),
+                Topic(f"{RESULTS_PREFIX}/{arm}/intent", FLOAT64_ARRAY, "intent", arm),
+                Topic(f"{RESULTS_PREFIX}/{arm}/label", STRING, "label", arm)]
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class DvrkTopics:
     inputs: tuple[Topic, ...]
     set_scale: tuple[Topic, ...]  # arm None: the console's, for both arms
+    results: tuple[Topic, ...] = ()  # SIMS's own, published to the robot's ROS graph
 
     @classmethod
     def from_settings(cls, d: DvrkSettings) -> DvrkTopics:
@@ -101,7 +123,7 @@ class DvrkTopics:
             )
         else:
             outputs = (Topic(d.topic("set_scale_topic"), FLOAT64, "set_scale"),)
-        return cls(tuple(inputs), outputs)
+        return cls(tuple(inputs), outputs, results_topics() if d.publish_results else ())
 
 
 def distro_of_hash(type_hash: str) -> Distro | None:
@@ -160,6 +182,19 @@ class Cdr:
 
     def float64(self, value: float) -> bytes:
         return self.encode(self.message(FLOAT64, data=float(value)), FLOAT64)
+
+    def string(self, value: str) -> bytes:
+        return self.encode(self.message(STRING, data=value), STRING)
+
+    def intent(self, label: int, confidence: float, scores: tuple[float, float, float]) -> bytes:
+        """An Intent as std_msgs/Float64MultiArray (see :func:`results_topics`)."""
+        import numpy as np
+
+        T = self._store.types
+        dim = T["std_msgs/msg/MultiArrayDimension"](label=INTENT_LAYOUT, size=5, stride=5)
+        layout = T["std_msgs/msg/MultiArrayLayout"](dim=[dim], data_offset=0)
+        data = np.array([float(label), confidence, *scores], dtype=np.float64)
+        return self.encode(T[FLOAT64_ARRAY](layout=layout, data=data), FLOAT64_ARRAY)
 
 
 # -- reading the decoded messages ------------------------------------------------------
@@ -298,7 +333,7 @@ class RmwZenoh:
         subscriber) and a publisher per set_scale output."""
         out = [self.node_token(zid)]
         entity_id = 1
-        for kind, group in (("MS", topics.inputs), ("MP", topics.set_scale)):
+        for kind, group in (("MS", topics.inputs), ("MP", topics.set_scale + topics.results)):
             for topic in group:
                 out.append(self.entity_token(zid, entity_id, kind, topic))  # type: ignore[arg-type]
                 entity_id += 1

@@ -17,7 +17,7 @@ both).
 
 :func:`write_bag` writes a SIMS recording as a ROS 2 bag (MCAP storage, CDR, standard
 types): the kinematics on the dVRK's own topics, and SIMS's results on ``/sims/...``
-(see :data:`RESULT_TOPICS`).
+(the topics the bridge publishes live, :func:`bridge_dvrk.ros.results_topics`).
 """
 
 from __future__ import annotations
@@ -34,16 +34,17 @@ from scipy.spatial.transform import Rotation
 from bridge_dvrk.assembler import FrameAssembler
 from bridge_dvrk.ros import (
     BOOL,
-    FLOAT64,
     JOINT_STATE,
     JOY,
     POSE,
     STAMPED,
     TWIST,
+    Cdr,
     DvrkTopics,
     Topic,
     header_stamp_ns,
     READERS,
+    results_topics,
 )
 from sims.config import DvrkSettings
 from sims.errors import DecodeError, InputError
@@ -53,24 +54,6 @@ log = logging.getLogger("sims")
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
-FLOAT64_ARRAY = "std_msgs/msg/Float64MultiArray"
-STRING = "std_msgs/msg/String"
-INTENT_LAYOUT = "label_confidence_fine_neutral_coarse"  # the Float64MultiArray's one dimension
-
-
-def result_topics(arm: str) -> dict[str, tuple[str, str]]:
-    """SIMS's results as ROS topics: role -> (topic, type). ``/sims/{arm}/intent`` is a
-    std_msgs/Float64MultiArray [label (0 fine, 1 neutral, 2 coarse), confidence,
-    membership fine, neutral, coarse]: a standard type every ROS tool plots
-    (PlotJuggler, rqt_plot), with no custom package to install on the robot PC;
-    ``/sims/{arm}/label`` carries the label's name for ``ros2 topic echo``."""
-    return {"msf": (f"/sims/{arm}/msf", FLOAT64), "intent": (f"/sims/{arm}/intent", FLOAT64_ARRAY),
-            "label": (f"/sims/{arm}/label", STRING)}
-
-
-APPLIED_MSF_TOPIC = "/sims/msf"
-
-
 def _magic(path: Path, n: int) -> bytes:
     try:
         with open(path, "rb") as f:
@@ -270,23 +253,23 @@ def write_bag(out: Path, frames: Iterable[KinematicsFrame], scales: Iterable[Sca
                 put(clutch, JOY, T[JOY](header=header(t, ""), axes=np.array([], dtype=np.float32),
                                        buttons=np.array([1 if f.clutch else 0], dtype=np.int32)), t)
                 last[clutch] = f.clutch
+        # SIMS's results, on the same topics and types the bridge publishes live
+        cdr = Cdr(distro)  # type: ignore[arg-type]
+        results = {(t.role, t.arm): t for t in results_topics()}
+
+        def put_raw(topic: Topic, data: bytes, t_ns: int) -> None:
+            if topic.name not in conns:
+                conns[topic.name] = writer.add_connection(topic.name, topic.type, typestore=ts)
+            writer.write(conns[topic.name], t_ns, data)
+            written[topic.name] += 1
+
         for s in scales:
             t = s.header.stamp_ns
-            put(APPLIED_MSF_TOPIC, FLOAT64, T[FLOAT64](data=s.msf), t)
+            put_raw(results[("msf", None)], cdr.float64(s.msf), t)
             for arm, v in (("left", s.msf_left), ("right", s.msf_right)):
-                put(result_topics(arm)["msf"][0], FLOAT64, T[FLOAT64](data=v), t)
+                put_raw(results[("arm_msf", arm)], cdr.float64(v), t)
         for i in intents:
             t = i.header.stamp_ns
-            r = result_topics(i.arm)
-            put(r["intent"][0], FLOAT64_ARRAY, intent_array(ts, i), t)
-            put(r["label"][0], STRING, T[STRING](data=LABELS[i.label]), t)
+            put_raw(results[("intent", i.arm)], cdr.intent(i.label, i.confidence, i.scores), t)
+            put_raw(results[("label", i.arm)], cdr.string(LABELS[i.label]), t)
     return written
-
-
-def intent_array(ts, intent: Intent) -> object:  # noqa: ANN001
-    """An Intent as std_msgs/Float64MultiArray (see :func:`result_topics`)."""
-    T = ts.types
-    dim = T["std_msgs/msg/MultiArrayDimension"](label=INTENT_LAYOUT, size=5, stride=5)
-    layout = T["std_msgs/msg/MultiArrayLayout"](dim=[dim], data_offset=0)
-    data = np.array([float(intent.label), intent.confidence, *intent.scores], dtype=np.float64)
-    return T[FLOAT64_ARRAY](layout=layout, data=data)

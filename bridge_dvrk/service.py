@@ -26,7 +26,7 @@ from sims import keys
 from sims.codec import encode
 from sims.config import Settings
 from sims.errors import ConfigError, DecodeError
-from sims.messages import KinematicsFrame, Scale
+from sims.messages import LABELS, Intent, KinematicsFrame, Scale
 from sims.runtime import Composition, Node, Percentiles, install_signal_handlers, instance_name
 from sims.streams import new_source_id, with_source
 
@@ -58,15 +58,17 @@ class ScaleInput:
         self.source = source  # this bridge's identity
         self._drop = drop
 
-    def on_scale(self, scale: Scale) -> None:
+    def on_scale(self, scale: Scale) -> bool:
+        """Take the arbiter's scale; False when it is not this bridge's (dropped)."""
         if self.source and scale.header.source not in ("", self.source):
             if self._drop is not None:
                 self._drop("foreign_source")
-            return
+            return False
         s = self.settings
         bound = lambda v: min(max(v, s.msf_min), s.msf_max)  # noqa: E731
         self.msf, self.msf_left, self.msf_right = bound(scale.msf), bound(scale.msf_left), bound(scale.msf_right)
         self.seen_ns = time.time_ns()
+        return True
 
     def for_arm(self, arm: str | None, rule: str) -> float:
         """The MSF for one teleop: the paper's larger of the two (``max``), or its own."""
@@ -194,6 +196,30 @@ class RosInputs:
             node.extra["console_scale"] = value  # the console's echo of a request, not what was applied
 
 
+class ResultsToRos:
+    """The arbiter's MSF and the driving estimator's intents, out to the robot's ROS graph
+    as /sims/... topics (bridge_dvrk.ros.results_topics), as they arrive."""
+
+    def __init__(self, link: RobotLink, scale: ScaleInput) -> None:
+        self.link = link
+        self.scale = scale
+
+    def on_scale(self, s: Scale) -> None:
+        if not self.scale.on_scale(s) or self.link.cdr is None:
+            return
+        cdr = self.link.cdr
+        self.link.publish_result("msf", None, cdr.float64(self.scale.msf))
+        self.link.publish_result("arm_msf", "left", cdr.float64(self.scale.msf_left))
+        self.link.publish_result("arm_msf", "right", cdr.float64(self.scale.msf_right))
+
+    def on_intent(self, i: Intent) -> None:
+        cdr = self.link.cdr
+        if cdr is None or (self.scale.source and i.header.source not in ("", self.scale.source)):
+            return
+        self.link.publish_result("intent", i.arm, cdr.intent(i.label, i.confidence, i.scores))
+        self.link.publish_result("label", i.arm, cdr.string(LABELS[i.label]))
+
+
 def _ros_main(settings: Settings, source: str, duration_s: float | None, composition: Composition | None = None) -> None:
     from bridge_dvrk.assembler import FrameAssembler
     from bridge_dvrk.robot import RobotLink, diagnose
@@ -219,7 +245,10 @@ def _ros_main(settings: Settings, source: str, duration_s: float | None, composi
         inputs = RosInputs(settings, link, assembler, sinks, node)
         source_id = node.extra["source"] = new_source_id(source)
         scale = ScaleInput(settings, source_id, node.drop)
-        node.subscribe(keys.msf(node.ns), Scale, scale.on_scale)
+        results = ResultsToRos(link, scale)
+        node.subscribe(keys.msf(node.ns), Scale, results.on_scale)
+        for arm in settings.arms:
+            node.subscribe(keys.intent(node.ns, arm, settings.arbiter_estimator), Intent, results.on_intent)
         frames = node.publisher(keys.kinematics(node.ns))
         held_by: Counter[str] = Counter()
         seq = sent = stale_frames = mismatches = 0

@@ -53,6 +53,8 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 JOY = "sensor_msgs/msg/Joy"
 BOOL = "std_msgs/msg/Bool"
 FLOAT64 = "std_msgs/msg/Float64"
+FLOAT64_ARRAY = "std_msgs/msg/Float64MultiArray"
+STRING = "std_msgs/msg/String"
 
 ROUTER_PORT = 7447
 # rmw_zenohd's shipped router config, the parts that decide routing and binding
@@ -137,7 +139,8 @@ class Dvrk:
         self.distro, self.domain, self.console = distro, domain, console
         self.ts = get_typestore(Stores.ROS2_HUMBLE if distro == "humble" else Stores.ROS2_JAZZY)
         self.lock = threading.Lock()
-        self.graph: dict[str, tuple[str, str, str]] = {}  # token -> (kind, topic, type)
+        self.graph: dict[str, tuple[str, str, str, str]] = {}  # token -> (kind, topic, type, hash)
+        self.echoed: dict[str, list] = {}  # what ros2 topic echo /sims/... shows
         self.following = dict.fromkeys(PAIRS, False)
         self.scales = {**dict.fromkeys(PAIRS, 1.0), CAMERA_TELEOP: 1.0}
         self.invalid: set[str] = set()
@@ -179,11 +182,11 @@ class Dvrk:
             if sample.kind == zenoh.SampleKind.DELETE:
                 self.graph.pop(str(sample.key_expr), None)
             elif len(parts) == 13 and parts[2] != self._zid:
-                self.graph[str(sample.key_expr)] = (parts[5], parts[9].replace("%", "/"), parts[10])
+                self.graph[str(sample.key_expr)] = (parts[5], parts[9].replace("%", "/"), parts[10], parts[11])
 
     def subscribed(self, topic: str, ros_type: str) -> bool:
         with self.lock:
-            return any(k == "MS" and t == topic and ty == dds(ros_type) for k, t, ty in self.graph.values())
+            return any(k == "MS" and t == topic and ty == dds(ros_type) for k, t, ty, _ in self.graph.values())
 
     def attachment(self, gid: bytes) -> bytes:
         self.seq += 1
@@ -221,6 +224,10 @@ class Dvrk:
         for topic in [f"/{p}/set_scale" for p in PAIRS] + [f"/{self.console}/teleop/set_scale"]:
             self._token("MS", topic, FLOAT64, VOLATILE_QOS)
             self.held.append(s.declare_subscriber(self.key(topic, FLOAT64), self._set_scale_handler(topic)))
+        # a lab's `ros2 topic echo` of SIMS's results: the exact key, type and hash
+        for topic, typ in (("/sims/msf", FLOAT64), ("/sims/left/msf", FLOAT64),
+                           ("/sims/left/intent", FLOAT64_ARRAY), ("/sims/left/label", STRING)):
+            self.held.append(s.declare_subscriber(self.key(topic, typ), self._echo_handler(topic, typ)))
         # the state at start-up, published once (latched): following false, clutch released
         for p in PAIRS:
             self.publish_following(p)
@@ -312,10 +319,27 @@ class Dvrk:
 
         return on_sample
 
+    def _echo_handler(self, topic: str, ros_type: str):  # noqa: ANN202
+        def on_sample(sample: zenoh.Sample) -> None:
+            att = sample.attachment
+            if att is None or len(att.to_bytes()) != 33:
+                self.rejected.append(f"{topic}: no rmw_zenoh attachment")
+                return
+            msg = self.ts.deserialize_cdr(sample.payload.to_bytes(), ros_type)
+            value = msg.data if ros_type != FLOAT64_ARRAY else [float(x) for x in msg.data] + [msg.layout.dim[0].label]
+            with self.lock:
+                self.echoed.setdefault(topic, []).append(value if not isinstance(value, float) else float(value))
+                del self.echoed[topic][:-5]
+
+        return on_sample
+
     def state(self) -> dict:
         with self.lock:
-            subs = sorted({t for k, t, _ in self.graph.values() if k == "MS"})
+            subs = sorted({t for k, t, _, _ in self.graph.values() if k == "MS"})
+            pubs = {t: [ty, h] for k, t, ty, h in self.graph.values() if k == "MP" and t.startswith("/sims/")}
             return {"set_scales": dict(self.set_scales), "subscribed": subs, "scales": dict(self.scales),
+                    "sims_publishers": pubs, "echoed": {k: list(v) for k, v in self.echoed.items()},
+                    "hashes": {"float64": self.type_hash(FLOAT64), "array": self.type_hash(FLOAT64_ARRAY)},
                     "following": dict(self.following), "rejected": list(self.rejected), "invalid": sorted(self.invalid)}
 
 

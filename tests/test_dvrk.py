@@ -93,7 +93,15 @@ def test_tokens_match_rmw_zenoh_format() -> None:
     subs = {e.topic: e for e in parsed if e.kind == "MS"}
     assert set(subs) == {t.name for t in topics.inputs}
     assert subs["/PSM2/measured_cp"].type == "geometry_msgs::msg::dds_::PoseStamped_"
-    assert [e.topic for e in parsed if e.kind == "MP"] == ["/MTML_PSM2/set_scale", "/MTMR_PSM1/set_scale"]
+    results = ["/sims/msf", "/sims/left/msf", "/sims/left/intent", "/sims/left/label", "/sims/right/msf",
+               "/sims/right/intent", "/sims/right/label"]
+    assert [e.topic for e in parsed if e.kind == "MP"] == ["/MTML_PSM2/set_scale", "/MTMR_PSM1/set_scale", *results]
+    mp = {e.topic: e for e in parsed if e.kind == "MP"}
+    assert mp["/sims/left/intent"].type == "std_msgs::msg::dds_::Float64MultiArray_"
+    assert mp["/sims/msf"].hash == Cdr("jazzy").type_hash(FLOAT64)
+    quiet = RmwZenoh(0, Cdr("jazzy")).tokens("ab12", DvrkTopics.from_settings(DvrkSettings(publish_results=False)))
+    assert [parse_token(t).topic for t in quiet if parse_token(t).kind == "MP"] == ["/MTML_PSM2/set_scale",
+                                                                                    "/MTMR_PSM1/set_scale"]
     assert len({e.id for e in parsed if e.kind != "NN"}) == len(parsed) - 1, "entity ids are unique"
     # latched topics are TRANSIENT_LOCAL subscriptions (rmw_qos_durability_policy_e 1), depth 1
     assert subs["/console/clutch"].qos == ":1:,1:,:,:,," and subs["/MTML_PSM2/following"].qos == ":1:,1:,:,:,,"
@@ -477,7 +485,8 @@ def test_rmw_zenoh_tokens_frames_stale_and_bad_input(bus) -> None:
             assert subs["/MTML/measured_cp"].hash == fake.type_hash(POSE)
             assert subs["/console/clutch"].type == "sensor_msgs::msg::dds_::Joy_"
             assert [e.node for e in mine if e.kind == "NN"] == ["sims_bridge"]
-            assert sorted(e.topic for e in fake.entities("MP")) == ["/MTML_PSM2/set_scale", "/MTMR_PSM1/set_scale"]
+            assert sorted(e.topic for e in fake.entities("MP") if not e.topic.startswith("/sims/")) == [
+                "/MTML_PSM2/set_scale", "/MTMR_PSM1/set_scale"]
             assert len({e.zid for e in mine}) == 1
 
             # the robot publishes (only because the bridge subscribes): frames are fresh and right

@@ -186,6 +186,17 @@ def test_console_pc_drives_the_robot_pc(hosts, tmp_path) -> None:
     assert state["scales"]["MTMR_MTML_ECM"] == 1.0, "the camera teleop is never rescaled"
     bridge = observer.watch(1.2)["bridge"]
     assert bridge["ros_distro"] == "jazzy" and bridge["robot_nodes"] >= 1 and bridge["robot_linked"] == 1
+    # SIMS's results in the robot's ROS graph: publisher tokens of the right type and hash,
+    # samples with the attachment on the exact key (what ros2 topic echo /sims/msf sees)
+    pubs, hashes, echoed = state["sims_publishers"], state["hashes"], state["echoed"]
+    assert pubs["/sims/msf"] == ["std_msgs::msg::dds_::Float64_", hashes["float64"]]
+    assert pubs["/sims/left/intent"] == ["std_msgs::msg::dds_::Float64MultiArray_", hashes["array"]]
+    assert {"/sims/right/msf", "/sims/right/intent", "/sims/left/label", "/sims/right/label"} <= set(pubs)
+    assert echoed["/sims/msf"] and all(0.2 <= v <= 0.4 for v in echoed["/sims/msf"]), echoed
+    label, confidence, *memberships, layout = echoed["/sims/left/intent"][-1]
+    assert label in (0.0, 1.0, 2.0) and 0 <= confidence <= 1 and sum(memberships) == pytest.approx(1.0, abs=1e-6)
+    assert layout == "label_confidence_fine_neutral_coarse"
+    assert echoed["/sims/left/label"][-1] in ("fine", "neutral", "coarse")
     assert abs(bridge["scale_readback_left"] - bridge["set_scale_left"]) < 1e-9  # the teleop's own scale read back
 
     # dVRK 2.4 goes on publishing a faulted arm, with zero stamps: SIMS fails safe

@@ -15,7 +15,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
-from bridge_dvrk.rosbag import INTENT_LAYOUT, is_rosbag, read_bag
+from bridge_dvrk.ros import INTENT_LAYOUT
+from bridge_dvrk.rosbag import is_rosbag, read_bag
 from bridge_dvrk.sim import SimSurgeon
 from sims.config import DvrkSettings, load_settings
 from sims.errors import InputError
