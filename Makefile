@@ -31,7 +31,7 @@ model: $(STAMP)
 
 # Re-resolve the lock file after changing pyproject.toml dependencies.
 lock:
-	uv pip compile pyproject.toml --extra test --python-version 3.11 --generate-hashes -o requirements.lock
+	uv pip compile pyproject.toml --extra test --extra bench --python-version 3.11 --generate-hashes -o requirements.lock
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

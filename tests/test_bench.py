@@ -3,13 +3,14 @@ measurement of each floor and of the pipeline, over real Zenoh sessions."""
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
 import pytest
 import zenoh
 
-from sims.bench import live, relay
+from sims.bench import _peer_entry, compare, live, peers, relay, scale
 from sims.config import load_settings
 from sims.runtime import free_port, zenoh_config
 
@@ -74,3 +75,66 @@ def test_subscriber_cost_measures_each_kind() -> None:
     assert r.received == r.sent == 60  # the relay among them put every frame on
     assert {c["service"] for c in r.cpu} == set(live.SUBSCRIBERS)
     assert all(c["cpu_pct"] >= 0 and c["rss_mb"] > 0 for c in r.cpu)
+
+
+# -- the peers, the scale curve, --compare ------------------------------------------------
+
+
+
+@pytest.mark.parametrize("mode", ["processes", "in_process"])
+@pytest.mark.skipif(peers.missing("cyclonedds") is not None, reason="cyclonedds not installed")
+def test_cyclone_chain_delivers_every_frame(mode: str) -> None:
+    r = peers.run("cyclonedds", mode, 100.0, 1.0, free_port())
+    assert r.sent == 100 and r.received == r.sent and len(r.latency_us) == r.sent
+    assert 0 < min(r.latency_us) and max(r.latency_us) < 1e6
+    assert len(r.cpu) == (peers.RELAYS if mode == "processes" else 1)
+
+
+@pytest.mark.skipif(peers.missing("dora") is not None, reason="dora-rs not installed")
+def test_dora_dataflow_delivers_every_frame(tmp_path) -> None:  # noqa: ANN001
+    flow = json.loads(peers.dataflow(tmp_path, 100.0, 1.0).read_text())
+    assert [n["id"] for n in flow["nodes"]] == ["source", "relay1", "relay2", "relay3", "sink"]
+    assert all(i["queue_size"] == peers.DORA_QUEUE for n in flow["nodes"] for i in n.get("inputs", {}).values())
+    r = peers.run("dora", "processes", 100.0, 1.0, 0)
+    assert r.sent == 100 and r.received == r.sent
+    assert {c["service"] for c in r.cpu} == {f"dora relay {i + 1}" for i in range(peers.RELAYS)}
+
+
+def test_a_peer_that_cannot_run_says_why() -> None:
+    with pytest.raises(ValueError, match="not a peer"):
+        peers.missing("ros1")
+    assert all(peers.missing(s) is None or "not installed" in peers.missing(s) for s in peers.SYSTEMS)
+
+
+def test_peer_entry_has_bench_json_fields() -> None:
+    rs = [live.Result(100.0, "processes", [100.0 * (k + 1) for k in range(100)], 100, 99,
+                      [{"service": f"r{i}", "cpu_pct": c} for i, c in enumerate((2.0, 4.0, 6.0))])]
+    e = _peer_entry("cyclonedds", "processes", 100.0, rs)
+    assert e == {"system": "cyclonedds", "mode": "processes", "rate_hz": 100.0, "p50_us": e["p50_us"],
+                 "p99_us": e["p99_us"], "max_us": 10000, "sent": 100, "received": 99, "cpu_pct": 4.0, "relays": 3}
+    assert e["p50_us"] <= e["p99_us"] <= e["max_us"]
+
+
+def test_scale_through_a_router_counts_every_scale_and_the_routers_cpu() -> None:
+    s = scale.run(1, "router", 100.0, 1.0, free_port())
+    assert s["sent"] == 100 and s["received"] == s["sent"]
+    assert s["router_cpu_pct"] is not None and s["router_cpu_pct"] >= 0
+    with pytest.raises(ValueError, match="not a way"):
+        scale.run(1, "multicast", 100.0, 1.0, 1)
+
+
+def test_compare_reports_ratios_not_times() -> None:
+    def bench(p99: int, floor: int, dds: int, lost: int) -> dict:
+        return {"machine": {"date": "d"}, "offline": {"ratio": 30.0},
+                "live": [{"rate_hz": 100.0, "mode": "processes", "p99_ratio": round(p99 / floor, 2),
+                          "p99_ratio_cyclonedds": round(p99 / dds, 2), "floor_p99_us": floor,
+                          "sent": 100, "received": 100 - lost}],
+                "peers": [{"system": "cyclonedds", "mode": "processes", "rate_hz": 100.0, "p99_us": dds}],
+                "scale": [{"pipelines": 1, "via": "router", "p99_us": 1000, "sent": 1, "received": 1},
+                          {"pipelines": 8, "via": "router", "p99_us": 3000, "sent": 8, "received": 8}]}
+    old, new = bench(4000, 2000, 2000, 0), bench(2000, 1000, 1000, 3)  # a machine twice as fast: no change
+    a, b = compare.ratios(old), compare.ratios(new)
+    assert a == b and a["live 100 Hz processes, p99 over cyclonedds chain"] == 2.0
+    assert a["scale via router, p99 of 8 over 1"] == 3.0
+    assert compare.losses(new)["live 100 Hz processes, lost"] == 3
+    assert compare.table(old, new).row_count == len(a) + len(compare.losses(new))
