@@ -289,6 +289,7 @@ class Node:
         self.session: zenoh.Session | None = None  # with a Zenoh bus: for tools that need more than the Bus
         self.bus: Bus | None = bus
         self._owns_bus = False
+        self._bus_given = bus is not None
 
     # lifecycle -------------------------------------------------------------------
     def __enter__(self) -> Node:
@@ -475,7 +476,8 @@ class Node:
             # what exists once the node is wired (modules, models, Zenoh objects) lives as
             # long as the process: out of the cyclic collector's sight, a full collection
             # costs microseconds, not the ~13 ms it takes here at 40,000 objects
-            if self.composition is None or self.composition.freeze:
+            # (not on a bus given in memory: that is a test, and the process goes on)
+            if not self._bus_given and (self.composition is None or self.composition.freeze):
                 gc.freeze()
             now = time.monotonic()
             self._due = [now + p for p, _ in self._timers] + [now]

@@ -1,0 +1,286 @@
+"""Each service's glue on the in-memory bus (sims/bus.py): the same Node, handlers and
+codec as live, no Zenoh, milliseconds a test. What crosses processes keeps its
+real-process tests (test_live.py, test_lifecycle_live.py, test_faults.py, ...)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import msgpack
+import pytest
+
+from services.feature_extractor.service import ExtractorService
+from services.intent_estimator.service import EstimatorService
+from services.msf_arbiter.service import ArbiterService
+from services.trainer.service import TrainerService
+from sims import keys
+from sims.bus import MemoryBus, Reply, intersects
+from sims.codec import decode, encode
+from sims.config import load_settings
+from sims.estimators import IntentEstimator
+from sims.messages import ArmKinematics, Features, Header, Intent, KinematicsFrame, ModelUpdate, Scale, Side
+from sims.model import load_model
+from sims.runtime import Node
+from sims.service import Service, attach, node_for
+
+NS = "mem"
+I3 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+
+
+def settings(**over):  # noqa: ANN201
+    return load_settings(namespace=NS, **over)
+
+
+class Wired:
+    """A service on a node on its own in-memory bus; ``put`` delivers as the bus would."""
+
+    def __init__(self, service: Service, bus: MemoryBus | None = None, **over) -> None:
+        self.bus = bus or MemoryBus()
+        self.service = service
+        self.node: Node = node_for(service, settings(**over), bus=self.bus).__enter__()
+        attach(service, self.node)
+
+    def put(self, key: str, message) -> None:  # noqa: ANN001
+        self.bus.put(key, encode(message) if not isinstance(message, bytes) else message)
+
+    def sent(self, key: str, model):  # noqa: ANN001, ANN201
+        return [decode(p, model) for p in self.bus.sent_on(key)]
+
+    def run_queued(self, seconds: float = 0.05) -> None:
+        """The worker's turn: queued samples, call_soon work and due timers."""
+        self.node.serve_until(time.time_ns() + seconds * 1e9)
+
+    def close(self) -> None:
+        self.node.__exit__(None, None, None)
+        self.service.close()
+
+
+def header(seq: int, source: str = "src-a", stamp_ns: int | None = None) -> Header:
+    return Header(seq=seq, stamp_ns=stamp_ns if stamp_ns is not None else 1_000_000_000 + seq * 16_666_667,
+                  source=source)
+
+
+def frame(seq: int, speed: float = 0.1, stale: bool = False, source: str = "src-a") -> KinematicsFrame:
+    side = Side(position=(0.0, 0.0, 0.0), rotation=I3, velocity=(speed, 0.0, 0.0))
+    arm = ArmKinematics(leader=side, follower=side)
+    return KinematicsFrame(header=header(seq, source), left=arm, right=arm, stale=stale)
+
+
+def features(seq: int, arm: str = "left", f: float = 0.5, source: str = "src-a") -> Features:
+    return Features(header=header(seq, source), arm=arm, f1=f, f2=f, f3=f)
+
+
+def intent(seq: int, arm: str, label: int = 2, impl: str = "fcm", source: str = "src-a") -> Intent:
+    scores = [0.0, 0.0, 0.0]
+    scores[label] = 1.0
+    return Intent(header=header(seq, source), arm=arm, impl=impl, scores=tuple(scores), label=label,
+                  confidence=1.0, model_version=1)
+
+
+# ------------------------------------------------------------------ the bus itself
+
+@pytest.mark.parametrize(("a", "b", "match"), [
+    ("sims/x/intent/left/fcm", "sims/x/intent/left/*", True),
+    ("sims/x/intent/left/fcm", "sims/x/intent/right/*", False),
+    ("sims/x/alive/msf-arbiter/h-1", "sims/x/alive/**", True),
+    ("sims/x/alive", "sims/x/alive/**", True),
+    ("sims/x/msf", "sims/y/msf", False),
+    ("sims/x/intent/*/*", "sims/x/intent/left/speed", True),
+])
+def test_memory_bus_matches_key_expressions_as_zenoh(a: str, b: str, match: bool) -> None:
+    assert intersects(a, b) is match and intersects(b, a) is match
+
+
+def test_node_on_the_memory_bus_declares_its_token_and_counts_undecodable_payloads() -> None:
+    w = Wired(ExtractorService(settings(), "left"))
+    assert len(w.bus.alive(keys.alive(NS, "feature-extractor", "*"))) == 1
+    w.put(keys.kinematics(NS), b"\xc1 not msgpack")
+    w.put(keys.kinematics(NS), msgpack.packb({"header": {"seq": 1, "stamp_ns": 1, "schema_version": 9}}))
+    assert w.node.dropped["msgpack"] == 1 and w.node.dropped["version"] == 1
+    assert w.bus.sent_on(keys.features(NS, "left")) == []
+    w.close()
+    assert w.bus.alive(keys.alive_all(NS)) == []  # undeclared on close
+
+
+def test_a_slow_handler_sends_its_next_samples_to_the_queue_in_order() -> None:
+    seen: list[int] = []
+
+    class Slow(Service):
+        name = "slow"
+
+        def wire(self, node: Node) -> None:
+            node.handle(keys.features(node.ns, "left"), Features, self.on_features)
+
+        def on_features(self, f: Features, rx_ns: int) -> None:
+            seen.append(f.header.seq)
+            if f.header.seq == 0:
+                time.sleep(0.003)  # over the 1 ms inline budget: the next ones queue
+
+    w = Wired(Slow())
+    for seq in range(4):
+        w.put(keys.features(NS, "left"), features(seq))
+    assert seen == [0] and w.node.queued == 3
+    w.run_queued()
+    assert seen == [0, 1, 2, 3]
+    w.close()
+
+
+# ------------------------------------------------------------------ feature extractor
+
+def test_extractor_turns_frames_into_features_and_drops_stale_and_second_source() -> None:
+    w = Wired(ExtractorService(settings(), "left"))
+    for seq in range(3):
+        w.put(keys.kinematics(NS), frame(seq))
+    w.put(keys.kinematics(NS), frame(3, stale=True))
+    w.put(keys.kinematics(NS), frame(4, source="src-b"))  # while src-a is fresh
+    out = w.sent(keys.features(NS, "left"), Features)
+    assert [f.header.seq for f in out] == [0, 1, 2]
+    assert all(f.arm == "left" and f.f1 == pytest.approx(0.5) for f in out)  # 0.1 m/s of v_ref 0.2
+    assert w.service.dropped == {"stale": 1, "second_source": 1}
+    w.close()
+
+
+# ------------------------------------------------------------------ intent estimator
+
+def test_estimator_answers_each_features_and_drops_the_other_arms() -> None:
+    w = Wired(EstimatorService(settings(), "left", "fcm"))
+    w.put(keys.features(NS, "left"), features(1, "left", 0.9))
+    w.put(keys.features(NS, "left"), features(2, "right", 0.9))  # on the left key: refused
+    (out,) = w.sent(keys.intent(NS, "left", "fcm"), Intent)
+    assert out.header.seq == 1 and out.label == 2 and out.impl == "fcm"
+    assert w.service.dropped == {"wrong_arm": 1}
+    assert w.service.report()["label"] == "coarse" and w.service.report()["features"] == 1
+    w.close()
+
+
+def test_estimator_drops_an_estimate_that_breaks_the_contract() -> None:
+    class Broken(IntentEstimator):
+        name = "broken"
+
+        def estimate(self, f1: float, f2: float, f3: float):  # noqa: ANN201
+            return (float("nan"), 0.5, 0.5), 1, 0.5
+
+    service = EstimatorService(settings(), "left", "fixed")
+    service.state.estimator = Broken()
+    w = Wired(service)
+    w.put(keys.features(NS, "left"), features(1))
+    w.put(keys.features(NS, "left"), features(2))
+    assert w.bus.sent_on(keys.intent(NS, "left", "fixed")) == []
+    assert w.service.dropped == {"invalid_estimate": 2}
+    w.close()
+
+
+def test_estimator_hot_swaps_the_next_version_only_and_keeps_the_last_good_model() -> None:
+    w = Wired(EstimatorService(settings(), "left", "fcm"))
+    v1 = load_model()
+    assert w.service.state.estimator.model_version == v1.version
+    ahead = v1.model_copy(update={"version": 1_000_000_000})
+    bad = v1.model_construct(**{**dict(v1), "version": v1.version + 1,
+                                "centers": {**v1.centers, "f1": (0.9, 0.5, 0.1)}})  # not sorted
+    nxt = v1.model_copy(update={"version": v1.version + 1})
+    for model in (ahead, bad, nxt):
+        w.put(keys.model(NS, "left"), ModelUpdate.model_construct(header=header(model.version), arm="left",
+                                                                 model=model))
+    assert w.service.dropped["model_version"] == 1
+    # the unsorted model fails the message's own validation on the way in, before the swap rule
+    assert w.service.dropped["schema"] == 1
+    assert w.service.state.estimator.model_version == v1.version + 1 and w.service.state.swaps == 1
+    w.put(keys.features(NS, "left"), features(5))
+    assert w.sent(keys.intent(NS, "left", "fcm"), Intent)[-1].model_version == v1.version + 1
+    w.close()
+
+
+def test_a_late_estimator_catches_up_from_the_trainers_queryable_one_version_at_a_time() -> None:
+    bus = MemoryBus()
+    trainer = Wired(TrainerService(settings()), bus)
+    v1 = load_model()
+    arm = trainer.service.arms["left"]
+    for v in (v1.version + 1, v1.version + 2):  # the trainer has refitted twice
+        m = v1.model_copy(update={"version": v})
+        arm.models[v], arm.current = m, m
+    est = Wired(EstimatorService(settings(), "left", "fcm"), bus)  # asks at start: the answer waits for the worker
+    for _ in range(3):
+        est.run_queued(0.01)
+    assert est.service.state.estimator.model_version == v1.version + 2 and est.service.state.swaps == 2
+    assert not est.service.dropped
+    est.close()
+    trainer.close()
+
+
+# ------------------------------------------------------------------ msf arbiter
+
+def test_arbiter_publishes_one_scale_per_frame_counts_shadow_and_refusals() -> None:
+    w = Wired(ArbiterService(settings()))
+    for seq in range(1, 4):
+        w.put(keys.intent(NS, "left", "fcm"), intent(seq, "left"))
+        w.put(keys.intent(NS, "right", "fcm"), intent(seq, "right"))
+        w.put(keys.intent(NS, "right", "speed"), intent(seq, "right", impl="speed"))  # shadow
+    w.put(keys.intent(NS, "left", "fcm"), intent(4, "right"))  # the right arm's payload on the left key
+    w.put(keys.intent(NS, "left", "fcm"), intent(5, "left", source="src-b"))  # a second source
+    scales = w.sent(keys.msf(NS), Scale)
+    # seq 1: out with the left arm alone (the right not fresh yet), again with both; then
+    # each seq once every fresh arm has reported it
+    assert [s.header.seq for s in scales] == [1, 1, 2, 3]
+    assert all(0.2 <= s.msf <= 0.4 and not s.failsafe for s in scales)
+    assert scales[-1].msf > scales[0].msf  # coarse: ramps up
+    assert w.service.dropped == {"wrong_arm": 1, "second_source": 1}
+    assert w.service.report()["shadow"] == 3
+    w.close()
+
+
+def test_arbiter_fails_safe_to_msf_min_when_intents_stop() -> None:
+    w = Wired(ArbiterService(settings(msf_init=0.4)))
+    now = time.time_ns()
+    w.service.on_intent("left", intent(1, "left", label=1), now)
+    w.service.on_intent("right", intent(1, "right", label=1), now)
+    before = w.sent(keys.msf(NS), Scale)
+    assert before[-1].msf == pytest.approx(0.4) and not before[-1].failsafe
+    t = now + int(0.3e9)  # past stale_timeout_s (0.25 s): no fresh arm
+    for _ in range(40):
+        w.service.failsafe(t)
+        t += int(0.02e9)
+    scales = w.sent(keys.msf(NS), Scale)[len(before):]
+    assert scales and all(s.failsafe for s in scales)
+    msfs = [s.msf for s in scales]
+    assert msfs == sorted(msfs, reverse=True) and msfs[-1] < 0.4 and min(msfs) >= 0.2
+    w.close()
+
+
+def test_arbiter_switches_estimator_through_its_queryable_and_refuses_an_unknown_one() -> None:
+    w = Wired(ArbiterService(settings()))
+    replies: list[Reply] = []
+    w.bus.get(keys.ctl(NS, "arbiter"), replies.append, payload=json.dumps({"estimator": "speed"}))
+    w.bus.get(keys.ctl(NS, "arbiter"), replies.append, payload=json.dumps({"estimator": "nope"}))
+    w.bus.get(keys.ctl(NS, "arbiter"), replies.append, payload=b"not json")
+    assert json.loads(replies[0].ok) == {"estimator": "speed"}
+    assert replies[1].ok is None and "unknown estimator 'nope'" in replies[1].err
+    assert replies[2].err == "request is not JSON"
+    w.put(keys.intent(NS, "left", "fcm"), intent(1, "left"))  # now a shadow
+    assert w.service.report()["estimator"] == "speed" and w.service.report()["shadow"] == 1
+    w.close()
+
+
+# ------------------------------------------------------------------ trainer
+
+def test_trainer_answers_queries_and_refuses_what_it_cannot_answer() -> None:
+    w = Wired(TrainerService(settings()))
+    v = w.service.arms["left"].current.version
+    replies: list[Reply] = []
+    w.bus.get(keys.model(NS, "left"), replies.append)  # no payload: the current model
+    w.bus.get(keys.model(NS, "left"), replies.append, payload=json.dumps({"after": v}))  # none newer
+    w.bus.get(keys.model(NS, "left"), replies.append, payload=b"{")
+    assert decode(replies[0].ok, ModelUpdate).model.version == v
+    assert replies[1].err is not None and replies[2].err is not None
+    w.close()
+
+
+def test_trainer_buffers_one_source_and_drops_the_rest() -> None:
+    w = Wired(TrainerService(settings()))
+    w.put(keys.features(NS, "left"), features(1))
+    w.put(keys.features(NS, "left"), features(2, source="src-b"))
+    w.put(keys.features(NS, "left"), features(3, arm="right"))
+    w.run_queued()  # the trainer handles on its worker (not inline)
+    assert w.service.dropped == {"second_source": 1, "wrong_arm": 1}
+    assert len(w.service.arms["left"].buffer) == 1
+    w.close()
