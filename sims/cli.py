@@ -140,6 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--user", required=True)
     p.add_argument("--duration", type=float, default=60.0, help="seconds of calibration (default 60)")
     p.add_argument("--source", default="sim", help="bridge source (default sim)")
+    p.add_argument("--from", dest="recordings", nargs="+", type=Path, metavar="REC",
+                   help="fit from recorded calibration runs instead (ROS 2 bags, .mcap, JIGSAWS .txt)")
     _common(p)
 
     p = sub.add_parser("train", help="fit a user's models offline from recordings")
@@ -357,8 +359,10 @@ def dispatch(args: argparse.Namespace) -> int:
 
         return ctl_arbiter(settings, args.arbiter_estimator)
     if args.command == "calibrate":
-        from sims.lifecycle import calibrate
+        from sims.lifecycle import calibrate, calibrate_from
 
+        if args.recordings:
+            return calibrate_from(settings, args.recordings)
         return calibrate(settings, args.duration, args.source)
     if args.command == "train":
         from sims.lifecycle import train

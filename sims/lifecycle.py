@@ -4,6 +4,8 @@
   ``fixed`` estimator drives the arbiter, which then holds ``msf_init``); the
   features of both arms are recorded for the duration, pooled and fitted
   (scikit-fuzzy cmeans, c = 3), and the model is saved as the user's first version.
+- ``calibrate --from REC...``: the same fit from recorded calibration runs (ROS 2 bags,
+  SIMS recordings, JIGSAWS trials).
 - ``train``: the online trainer's data selection and fitting, offline, on recordings.
 - ``ctl_arbiter``: ask the running arbiter (its queryable) to follow another estimator.
 """
@@ -55,10 +57,40 @@ def calibrate(settings: Settings, duration_s: float, source: str = "sim") -> int
     if len(rows) < settings.trainer.min_points:
         raise InputError(f"calibration recorded {len(rows)} samples, fewer than trainer.min_points "
                          f"({settings.trainer.min_points}): is the source publishing?")
+    return _fit_first_model(settings, pdir, rows, {"msf": settings.msf_nominal, "duration_s": duration_s})
+
+
+def calibrate_from(settings: Settings, recordings: list[Path]) -> int:
+    """``sims calibrate --from REC...``: the user's first model from recorded calibration
+    runs (a lab's ROS 2 bags of two peg transfers at a nominal MSF, a SIMS recording, a
+    JIGSAWS trial): both arms' features, as the live extractor computes them, pooled."""
+    from bridge_dvrk.replay import at_source_rate, read_frames
+    from services.feature_extractor.features import FeatureExtractor
+
+    pdir = _profile_dir(settings)
+    rows: list[tuple[float, float, float]] = []
+    for path in recordings:
+        frames = read_frames(path, settings.dvrk)
+        at_rate = at_source_rate(settings, frames)
+        extractors = {a: FeatureExtractor.from_settings(a, at_rate) for a in ARMS}
+        for frame in frames:
+            if frame.stale:
+                continue
+            for arm in ARMS:
+                if extractors[arm].admit(frame, frame.header.stamp_ns) is None:
+                    rows.append(extractors[arm].update(frame))
+    if len(rows) < settings.trainer.min_points:
+        raise InputError(f"the recordings give {len(rows)} samples, fewer than trainer.min_points "
+                         f"({settings.trainer.min_points})")
+    return _fit_first_model(settings, pdir, rows, {"recordings": [p.name for p in recordings]})
+
+
+def _fit_first_model(settings: Settings, pdir: Path, rows: list[tuple[float, float, float]],
+                     provenance: dict) -> int:
     model = fit_model(np.asarray(rows), *fit_defaults(settings),
                       version=profiles.next_version(pdir), seed=settings.trainer.seed,
-                      provenance={"user": settings.user, "kind": "calibration", "msf": settings.msf_nominal,
-                                  "duration_s": duration_s, "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
+                      provenance={"user": settings.user, "kind": "calibration", **provenance,
+                                  "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
     model = accept(model, settings.trainer.min_fpc, settings.trainer.min_separation)
     path = profiles.save(pdir, "both", model)
     _print_model(model, len(rows), path)

@@ -224,3 +224,27 @@ def test_export_writes_a_bag_the_lab_s_tools_read(tmp_path) -> None:
     assert run_cli("offline", str(bag), "--out", str(a)).returncode == 0
     assert run_cli("offline", str(tmp_path / "again.mcap"), "--out", str(b)).returncode == 0
     assert trace(a) == trace(b) and len(trace(a)) > 400
+
+
+def test_calibrate_and_report_from_a_bag(tmp_path) -> None:
+    """The lab's workflow: a bag of a calibration run -> the user's first model; a bag of
+    a session -> the report (the offline pipeline over the bag's dVRK topics)."""
+    sim = SimSurgeon(seed=5, rate_hz=100.0)
+    out = tmp_path / "session"
+    names = {("left", "leader"): "MTML", ("left", "follower"): "PSM2",
+             ("right", "leader"): "MTMR", ("right", "follower"): "PSM1"}
+    with BagOf(out, "sqlite3", "humble") as bag:
+        bag.event("/console/clutch", T0, False)
+        for k in range(800):
+            f = sim.step(0.3, k, k * 10_000_000)
+            for (arm, side), name in names.items():
+                s = getattr(f.arm(arm), side)
+                bag.arm(name, T0 + k * 10_000_000, s.position, s.rotation, s.velocity)
+    r = run_cli("calibrate", "--user", "lab1", "--from", str(out), "--set", f"profiles_dir={tmp_path / 'profiles'}")
+    assert r.returncode == 0, r.stderr
+    assert "model v1 from 1600 samples" in r.stdout and (tmp_path / "profiles" / "lab1" / "both-v0001.json").is_file()
+    r = run_cli("report", str(out), "--out", str(tmp_path / "report"))
+    assert r.returncode == 0, r.stderr
+    page = (tmp_path / "report" / "report.html").read_text()
+    assert "over the ROS 2 bag" in page
+    assert "clutch</td><td>0 presses" in page  # the bag has a clutch topic: counted (a JIGSAWS bag's is absent)
