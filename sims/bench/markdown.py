@@ -1,0 +1,78 @@
+"""The README's Performance tables from a bench.json: ``python -m sims.bench.markdown
+bench.json`` prints them (Markdown), so that the README shows one run's figures as
+measured, side by side."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from sims.bench.peers import SYSTEMS
+
+NAMES = {"cyclonedds": "Cyclone DDS chain", "dora": "dora-rs chain"}
+
+
+def _ms(us: float) -> str:
+    return f"{us / 1000:.1f}"
+
+
+def _peer(result: dict, system: str, mode: str, rate: float) -> dict | None:
+    return next((p for p in result.get("peers", []) if p["system"] == system and p.get("mode") == mode
+                 and p["rate_hz"] == rate), None)
+
+
+def live_table(result: dict) -> str:
+    head = ["what", "SIMS pipeline p50 / p99 / max (ms)", "zenoh chain (floor)", "shaped floor",
+            *(NAMES[s] for s in SYSTEMS), "lost: pipeline, zenoh, " + ", ".join(SYSTEMS),
+            "goal: p99 <= Cyclone DDS chain"]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for e in result["live"]:
+        mode = "processes" if e["mode"] == "processes" else "one process"
+        cells = [f"{e['rate_hz']:g} Hz, {mode}", f"{_ms(e['p50_us'])} / {_ms(e['p99_us'])} / {_ms(e['max_us'])}",
+                 f"{_ms(e['floor_p50_us'])} / {_ms(e['floor_p99_us'])}, **{e['p99_ratio']}x**",
+                 f"{_ms(e['shaped_floor_p50_us'])} / {_ms(e['shaped_floor_p99_us'])}, **{e['p99_ratio_shaped']}x**"]
+        lost = [str(e["sent"] - e["received"]), str(e["floor_sent"] - e["floor_received"])]
+        for system in SYSTEMS:
+            p = _peer(result, system, e["mode"], e["rate_hz"])
+            if p is None or "not_run" in p:
+                cells.append("not run (bench.json says why)")
+                lost.append("-")
+            else:
+                cells.append(f"{_ms(p['p50_us'])} / {_ms(p['p99_us'])}, **{e[f'p99_ratio_{system}']}x**; "
+                             f"{p['cpu_pct']} % a relay")
+                lost.append(str(p["sent"] - p["received"]))
+        dds = e.get("p99_ratio_cyclonedds")
+        goal = "" if dds is None else ("met" if dds <= 1.0 else f"missed ({dds}x)")
+        rows.append("| " + " | ".join([*cells, " / ".join(lost) + f" of {e['sent']:,}", goal]) + " |")
+    return "\n".join(rows)
+
+
+def scale_table(result: dict) -> str:
+    scale = result.get("scale", [])
+    if not scale:
+        return ""
+    rows = ["| pipelines at 100 Hz | through one router: p50 / p99 (ms), lost | router CPU | CPU per pipeline "
+            "| as peers: p50 / p99 (ms), lost | CPU per pipeline |", "|---|---|---|---|---|---|"]
+    for n in sorted({s["pipelines"] for s in scale}):
+        by = {s["via"]: s for s in scale if s["pipelines"] == n}
+        r, p = by.get("router"), by.get("peers")
+        cells = [str(n)]
+        cells += ([f"{_ms(r['p50_us'])} / {_ms(r['p99_us'])}, {r['sent'] - r['received']} of {r['sent']:,}",
+                   f"{r['router_cpu_pct']} %", f"{r['pipeline_cpu_pct']} %"] if r else ["", "", ""])
+        cells += ([f"{_ms(p['p50_us'])} / {_ms(p['p99_us'])}, {p['sent'] - p['received']} of {p['sent']:,}",
+                   f"{p['pipeline_cpu_pct']} %"] if p else ["", ""])
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def main(argv: list[str]) -> int:
+    result = json.loads(Path(argv[0] if argv else "bench.json").read_text())
+    print(live_table(result))
+    print()
+    print(scale_table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
