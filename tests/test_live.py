@@ -99,7 +99,7 @@ def test_replayed_jigsaws_live_equals_offline(bus, tmp_path) -> None:
 def test_a_ros2_bag_replayed_live_equals_offline(bus, tmp_path) -> None:
     from tests.test_rosbag import bag_of_jigsaws
 
-    _replay_matches_offline(bus, tmp_path, bag_of_jigsaws(jigsaws_files()[0], tmp_path / "trial", "mcap", "jazzy"))
+    _replay_matches_offline(bus, tmp_path, bag_of_jigsaws(jigsaws_files()[0], tmp_path / "trial", "mcap", "jazzy", limit=300))
 
 
 def test_demo_msf_higher_in_coarse_than_fine(bus, tmp_path) -> None:

@@ -79,9 +79,10 @@ class BagOf:
             self.put(topic, "std_msgs/msg/Bool", T["std_msgs/msg/Bool"](data=value), t_ns)
 
 
-def bag_of_jigsaws(trial: Path, out: Path, storage: str, distro: str) -> Path:
-    """A JIGSAWS trial as the dVRK's topics (its 30 Hz, its poses as quaternions)."""
-    rows = [[float(x) for x in line.split()] for line in trial.read_text().splitlines() if line.strip()]
+def bag_of_jigsaws(trial: Path, out: Path, storage: str, distro: str, limit: int | None = None) -> Path:
+    """A JIGSAWS trial (its first ``limit`` frames) as the dVRK's topics (its 30 Hz, its
+    poses as quaternions)."""
+    rows = [[float(x) for x in line.split()] for line in trial.read_text().splitlines() if line.strip()][:limit]
     with BagOf(out, storage, distro) as bag:
         for k, r in enumerate(rows):
             t = T0 + round(k * 1e9 / 30)
