@@ -20,13 +20,18 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from bridge_dvrk.replay import at_source_rate, read_frames
+from services.feature_extractor.features import FeatureExtractor
 from services.trainer.fit import accept, fit_model, refit
 from services.trainer.selection import SequenceBuffer
 from sims import keys, profiles
 from sims.config import Settings
 from sims.errors import ConfigError, InputError, ModelRejected, SimsError
+from sims.estimators import available
 from sims.messages import ARMS, Features
 from sims.model import fit_defaults
+from sims.runtime import Node, install_signal_handlers
+from sims.supervisor import Supervisor
 
 
 def _profile_dir(settings: Settings) -> Path:
@@ -36,9 +41,6 @@ def _profile_dir(settings: Settings) -> Path:
 
 
 def calibrate(settings: Settings, duration_s: float, source: str = "sim") -> int:
-    from sims.runtime import Node, install_signal_handlers
-    from sims.supervisor import Supervisor
-
     pdir = _profile_dir(settings)
     held = settings.model_copy(update={"arbiter_estimator": "fixed", "msf_init": settings.msf_nominal, "user": None})
     rows: list[tuple[float, float, float]] = []
@@ -64,9 +66,6 @@ def calibrate_from(settings: Settings, recordings: list[Path]) -> int:
     """``sims calibrate --from REC...``: the user's first model from recorded calibration
     runs (a lab's ROS 2 bags of two peg transfers at a nominal MSF, a SIMS recording, a
     JIGSAWS trial): both arms' features, as the live extractor computes them, pooled."""
-    from bridge_dvrk.replay import at_source_rate, read_frames
-    from services.feature_extractor.features import FeatureExtractor
-
     pdir = _profile_dir(settings)
     rows: list[tuple[float, float, float]] = []
     for path in recordings:
@@ -99,9 +98,6 @@ def _fit_first_model(settings: Settings, pdir: Path, rows: list[tuple[float, flo
 
 def train(settings: Settings, recordings: list[Path]) -> int:
     """Offline: features of every recording, cut into sequences, refit per arm."""
-    from bridge_dvrk.replay import at_source_rate, read_frames
-    from services.feature_extractor.features import FeatureExtractor
-
     pdir = _profile_dir(settings)
     t = settings.trainer
     sequences: dict[str, list[np.ndarray]] = {a: [] for a in ARMS}
@@ -146,13 +142,9 @@ def ctl_arbiter(settings: Settings, estimator: str | None) -> int:
     """Ask the arbiter which estimator drives the MSF, or switch it to ``estimator``:
     only to one that runs for every arm (its liveliness tokens are on the bus), since an
     arbiter that follows an estimator nobody runs holds the MSF at msf_min."""
-    from sims.runtime import Node
-
     with Node(settings, "ctl", "cli") as node:
         reply = _ask_arbiter(node, {})  # also waits for discovery: the arbiter answers once we see it
         if estimator is not None and reply.ok is not None:
-            from services.intent_estimator.estimators import available
-
             if estimator not in available():  # the arbiter answers that one: unknown, and what is known
                 reply = _ask_arbiter(node, {"estimator": estimator})
                 raise SimsError(f"arbiter refused: {reply.err.payload.to_string()}" if reply.ok is None
@@ -185,8 +177,6 @@ def _ask_arbiter(node, request: dict):  # noqa: ANN001, ANN202
 def _estimators_running(node, arms: tuple[str, ...] | list[str], timeout_s: float = 1.0) -> dict[str, set[str]]:  # noqa: ANN001
     """Which estimator implementations have a live instance, per arm, by liveliness
     (an estimator's instance is named ``{arm}-{impl}-{host}-{pid}``)."""
-    from services.intent_estimator.estimators import available
-
     names = available()
     running: dict[str, set[str]] = {}
     for reply in node.session.liveliness().get(keys.alive(node.ns, "intent-estimator", "*"), timeout=timeout_s):

@@ -45,8 +45,10 @@ from pydantic import BaseModel, ValidationError
 
 import sims
 from sims import keys
+from sims.config import settings_json
 from sims.errors import InputError, SimsError
 from sims.messages import KinematicsFrame
+from sims.profiles import starting_model
 
 log = logging.getLogger("sims")
 
@@ -200,10 +202,8 @@ class RecordingWriter:
 
 
 def write_settings_metadata(writer: RecordingWriter, settings: Any) -> None:
-    """The effective settings and each arm's starting model, as the report shows them."""
-    from sims.profiles import starting_model  # the estimators' own choice of model
-    from sims.config import settings_json
-
+    """The effective settings and each arm's starting model (the estimators' own
+    choice), as the report shows them."""
     writer.add_metadata(SETTINGS_METADATA, {"json": settings_json(settings)})
     models = {}
     for arm in settings.arms:

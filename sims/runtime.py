@@ -25,6 +25,7 @@ import json
 import logging
 import os
 import queue
+import re
 import signal
 import socket
 import threading
@@ -139,8 +140,6 @@ def load_zenoh_file(path, setting: str) -> zenoh.Config:  # noqa: ANN001
 def _check_nesting(path) -> None:  # noqa: ANN001
     """Zenoh's JSON5 parser recurses without a limit and a file nested some thousands
     deep crashes the process (SIGSEGV): refuse one nested deeper than any config."""
-    import re
-
     try:
         text = open(path, "rb").read().decode("utf-8", "replace")
     except OSError:

@@ -11,13 +11,22 @@ A refit uses the newest ``M`` sequences, so the model follows the surgeon as the
 adapt, plus a retained fraction of the older ones, spread evenly over the history and
 always including the oldest (the calibration's era), so it does not forget the range
 of motion it was calibrated on.
+
+:class:`ArmTrainer` holds one arm's buffer, sequences and every model version the
+trainer has had (the online trainer's state, on its worker thread).
 """
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
+
+from sims import profiles
+from sims.config import Settings
+from sims.messages import FcmModel
+from sims.streams import StreamGate
 
 
 def qcd(x: np.ndarray) -> float:
@@ -83,3 +92,31 @@ def select_sequences(n: int, newest: int, retain_fraction: float) -> list[int]:
     else:
         old = sorted({round(i * (n_old - 1) / (keep - 1)) for i in range(keep)})
     return old + list(range(n_old, n))
+
+
+class ArmTrainer:
+    """One arm's buffer, sequences and models."""
+
+    def __init__(self, settings: Settings, arm: str) -> None:
+        t = settings.trainer
+        self.arm = arm
+        self.buffer = SequenceBuffer(t.min_points, t.max_points, t.qcd_threshold)
+        self.sequences: list[np.ndarray] = []
+        self.current = profiles.starting_model(settings, arm)
+        self.models = {self.current.version: self.current}  # every version it had, for catch-up
+        self.gate = StreamGate(settings.stale_timeout_s, settings.seq_window)
+        self.fitting = False
+        self.last_fit = 0.0
+        self.accepted = 0
+        self.rejected = 0
+
+    def answer(self, payload: bytes | None) -> FcmModel | None:
+        """The model a query asks for: without a payload the current one; with
+        ``{"after": V}`` this arm's model V + 1; None when there is no such model."""
+        if payload is None:
+            return self.current
+        try:
+            after = json.loads(payload)["after"]
+        except (ValueError, KeyError, TypeError):
+            return None
+        return self.models.get(after + 1) if type(after) is int else None

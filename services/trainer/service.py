@@ -13,7 +13,6 @@ buffer, so one sequence never mixes two sources.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -21,35 +20,18 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from services.trainer.fit import refit
-from services.trainer.selection import SequenceBuffer
+from services.trainer.selection import ArmTrainer
 from sims import keys, profiles
 from sims.bus import Query
 from sims.codec import encode
 from sims.config import Settings
 from sims.errors import ModelRejected
 from sims.messages import Features, FcmModel, Header, ModelUpdate
-from sims.runtime import Composition, Node, background_priority  # noqa: F401  (the bench's import)
+from sims.runtime import Composition, Node, background_priority
 from sims.service import Service, serve
-from sims.streams import NEXT, RESTART, StreamGate, announce_second_source
+from sims.streams import NEXT, RESTART, announce_second_source
 
 log = logging.getLogger("sims.trainer")
-
-
-class ArmTrainer:
-    """One arm's buffer, sequences and models (touched only on the worker thread)."""
-
-    def __init__(self, settings: Settings, arm: str) -> None:
-        t = settings.trainer
-        self.arm = arm
-        self.buffer = SequenceBuffer(t.min_points, t.max_points, t.qcd_threshold)
-        self.sequences: list[np.ndarray] = []
-        self.current = profiles.starting_model(settings, arm)
-        self.models = {self.current.version: self.current}  # every version it had, for catch-up
-        self.gate = StreamGate(settings.stale_timeout_s, settings.seq_window)
-        self.fitting = False
-        self.last_fit = 0.0
-        self.accepted = 0
-        self.rejected = 0
 
 
 class TrainerService(Service):
@@ -116,17 +98,10 @@ class TrainerService(Service):
         log.info("trainer: %s model v%d published", a.arm, result.version)
 
     def on_query(self, arm: str, query: Query) -> None:  # on the bus's thread
-        a = self.arms[arm]
-        model: FcmModel | None = a.current
-        if query.payload is not None:
-            try:
-                after = json.loads(query.payload)["after"]
-                model = a.models.get(after + 1) if type(after) is int else None
-            except (ValueError, KeyError, TypeError):
-                model = None
-            if model is None:
-                query.reply_err('expected {"after": VERSION} of a version this trainer has a successor for')
-                return
+        model = self.arms[arm].answer(query.payload)
+        if model is None:
+            query.reply_err('expected {"after": VERSION} of a version this trainer has a successor for')
+            return
         query.reply(keys.model(self.settings.namespace, arm), encode(self.update(arm, model)))
 
     @staticmethod

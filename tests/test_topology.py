@@ -1,0 +1,48 @@
+"""The declared topology (sims/topology.py) is what every launcher runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from bridge_dvrk.service import SOURCES as BRIDGE_SOURCES
+from sims import secure, topology
+from sims.cli import build_parser
+from sims.config import load_settings
+from sims.supervisor import in_process_services, service_commands
+
+
+def test_every_declared_service_is_a_sims_run_command_with_its_flags() -> None:
+    parser = build_parser()
+    for spec in topology.SERVICES:
+        for inst in topology.instances(load_settings(), impls=["speed"], trainer=True):
+            if inst.spec is spec:
+                args = parser.parse_args(["run", *inst.argv()])
+                assert args.service == spec.name
+                assert {a.dest: getattr(args, a.dest) for a in spec.args if a.dest in inst.kwargs} == inst.kwargs
+
+
+def test_sims_up_runs_each_instance_once_processes_and_in_process_alike() -> None:
+    s = load_settings()
+    cmds = service_commands(s, ["speed", "fcm"], source="replay", input_path=Path("run.mcap"), trainer=True)
+    assert list(cmds) == ["bridge", "feature-extractor-left", "feature-extractor-right",
+                          "intent-estimator-left-fcm", "intent-estimator-left-speed",
+                          "intent-estimator-right-fcm", "intent-estimator-right-speed", "msf-arbiter", "trainer"]
+    assert cmds["bridge"] == ["bridge", "--source", "replay", "--input", "run.mcap"]
+    composed = in_process_services(s, ["speed"], source="none", trainer=False)
+    assert [name for name, _, _ in composed][::-1] == list(service_commands(s, ["speed"], source="none"))
+    assert all(callable(main) for _, main, _ in composed)
+
+
+def test_adding_a_service_is_one_entry(monkeypatch) -> None:  # noqa: ANN001
+    arm = topology.Arg("--arm", "arm", {"required": True, "choices": topology.ARM_CHOICES})
+    extra = topology.ServiceSpec("watcher", "sims.recorder:main", "a test entry", (arm,), per="arm")
+    monkeypatch.setattr(topology, "SERVICES", (*topology.SERVICES, extra))
+    cmds = service_commands(load_settings(), source="none")
+    assert cmds["watcher-left"] == ["watcher", "--arm", "left"] and cmds["watcher-right"] == ["watcher", "--arm", "right"]
+    args = build_parser().parse_args(["run", "watcher", "--arm", "right"])  # and `sims run` knows it
+    assert args.service == "watcher" and args.arm == "right"
+
+
+def test_the_bridges_sources_and_the_secure_identities_are_the_tables() -> None:
+    assert tuple(BRIDGE_SOURCES) == topology.SOURCES
+    assert set(secure.SERVICES) == set(topology.NAMES)
