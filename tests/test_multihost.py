@@ -14,6 +14,8 @@ import time
 
 import pytest
 
+from tests.conftest import pipeline
+
 pytestmark = pytest.mark.integration
 
 OBSERVE = """
@@ -99,9 +101,8 @@ def test_pipeline_across_three_hosts(hosts) -> None:
            "--namespace", ns)
         time.sleep(1.0)
         client_s = ["--mode", "client", "--connect", f"tcp/{r_services}:7457", "--namespace", ns]
-        for argv in (["feature-extractor", "--arm", "left"], ["feature-extractor", "--arm", "right"],
-                     ["intent-estimator", "--arm", "left"], ["intent-estimator", "--arm", "right"], ["msf-arbiter"]):
-            on("services", *py, "run", *argv, *client_s)
+        for argv in pipeline():  # every service but the bridge, from sims/topology.py
+            on("services", *py, *argv, *client_s)
         on("bridge", *py, "run", "bridge", "--source", "sim", "--mode", "client",
            "--connect", f"tcp/{r_bridge}:7457", "--namespace", ns)
         obs = on("services", sys.executable, "-c", OBSERVE, ns, f"tcp/{r_services}:7457", "40")
