@@ -66,11 +66,52 @@ def scale_table(result: dict) -> str:
     return "\n".join(rows)
 
 
+def _span(values: list[float]) -> str:
+    lo, hi = min(values), max(values)
+    return f"{lo:g} %" if lo == hi else f"{lo:g} to {hi:g} %"
+
+
+def other_table(result: dict) -> str:
+    rows = ["| what | measured | beside it, same run |", "|---|---|---|"]
+    o = result["offline"]
+    rows.append(f"| offline pipeline (`sims offline`), frames/s | {o['fps']:,} | naive (cmeans_predict per "
+                f"membership) {o['naive_fps']:,}: **{o['ratio']}x** |")
+    cpu = result.get("cpu", [])
+    for mode in ("processes", "in_process"):
+        for rate in sorted({c["rate_hz"] for c in cpu}):
+            mine = [c for c in cpu if c["mode"] == mode and c["rate_hz"] == rate]
+            svc = [c["cpu_pct"] for c in mine if "floor" not in c["service"]]
+            floor = [c["cpu_pct"] for c in mine if "floor" in c["service"]]
+            if svc:
+                what = "per service" if mode == "processes" else "all five in one process"
+                rows.append(f"| CPU {what} at {rate:g} Hz (of one core) | {_span(svc)} | the floors' relays "
+                            f"{_span(floor)} |")
+    subs = result.get("subscriber_cpu", [])
+    if subs:
+        rows.append("| CPU of one subscriber at 60 Hz, no work | "
+                    + "; ".join(f"{c['service']} {c['cpu_pct']} %" for c in subs) + " | |")
+    rss = [c["rss_mb"] for c in cpu if c["mode"] == "processes" and "floor" not in c["service"]]
+    if rss:
+        rows.append(f"| RSS per service | {min(rss):.0f} to {max(rss):.0f} MB | |")
+    if "trainer" in result:
+        r = result["trainer"]["refit"]
+        rows.append(f"| trainer refit, 10 min of 60 Hz data | {r['trainer_refit_s']:.2f} s (the trainer's selection; "
+                    f"all samples: {r['fit_all_s']:.2f} s) | |")
+        lat = {e["with_refit"]: e for e in result["trainer"]["estimator_latency"]}
+        if lat:
+            rows.append(f"| estimator latency p50 / p99, without / with a refit beside it | "
+                        f"{_ms(lat[False]['p50_us'])} / {_ms(lat[False]['p99_us'])} ms, "
+                        f"{_ms(lat[True]['p50_us'])} / {_ms(lat[True]['p99_us'])} ms | |")
+    return "\n".join(rows)
+
+
 def main(argv: list[str]) -> int:
     result = json.loads(Path(argv[0] if argv else "bench.json").read_text())
     print(live_table(result))
     print()
     print(scale_table(result))
+    print()
+    print(other_table(result))
     return 0
 
 
