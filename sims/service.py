@@ -15,8 +15,8 @@ A service:
 - declares its handlers, timers and queryables in :meth:`wire`, which gets the open
   Node (for the namespace, publishing outside a handler and queries).
 
-Nothing here imports Zenoh: a service runs the same on the Zenoh bus and on the
-in-memory one (sims/bus.py) of the unit tests.
+A service touches no Zenoh API (only the Node and sims/bus.py's Query and Reply), so
+it runs the same on the Zenoh bus and on the in-memory one of the unit tests.
 """
 
 from __future__ import annotations

@@ -284,3 +284,17 @@ def test_trainer_buffers_one_source_and_drops_the_rest() -> None:
     assert w.service.dropped == {"second_source": 1, "wrong_arm": 1}
     assert len(w.service.arms["left"].buffer) == 1
     w.close()
+
+
+def test_arbiters_fail_safe_timer_runs_on_the_node_and_sleeps_while_intents_are_fresh() -> None:
+    w = Wired(ArbiterService(settings(msf_init=0.4, stale_timeout_s=0.3)), stale_timeout_s=0.3, msf_init=0.4)
+    w.put(keys.intent(NS, "left", "fcm"), intent(1, "left", label=1))  # rx_ns: now, stamped by the node
+    w.put(keys.intent(NS, "right", "fcm"), intent(1, "right", label=1))
+    fresh = len(w.sent(keys.msf(NS), Scale))
+    t0 = time.monotonic()
+    w.run_queued(0.05)  # within stale_timeout_s: the timer has nothing to publish
+    assert len(w.sent(keys.msf(NS), Scale)) == fresh
+    w.run_queued(0.6)
+    failsafe = [s for s in w.sent(keys.msf(NS), Scale) if s.failsafe]
+    assert failsafe and failsafe[-1].msf < 0.4 and time.monotonic() - t0 < 2.0
+    w.close()

@@ -41,16 +41,18 @@ class ArbiterService(Service):
         self.choice = EstimatorChoice(settings.arbiter_estimator)
         # the fail-safe needs no faster clock than 50 Hz; the output rate follows the input
         self.tick_s = max(1.0 / settings.rate_hz, FAILSAFE_TICK_S)
+        self.ns = settings.namespace
+        self.msf_key, self.ctl_key = keys.msf(self.ns), keys.ctl(self.ns, "arbiter")
         self.latency = Percentiles()
         self.shadow = 0
         self.last: Output | None = None
         self.node: Node | None = None
 
     def wire(self, node: Node) -> None:
-        self.node, ns = node, node.ns
+        self.node = node
         for arm in ARMS:
-            node.handle(keys.intent_any_impl(ns, arm), Intent, lambda i, rx, arm=arm: self.on_intent(arm, i, rx))
-        node.queryable(keys.ctl(ns, "arbiter"), self.on_ctl)
+            node.handle(keys.intent_any_impl(self.ns, arm), Intent, lambda i, rx, arm=arm: self.on_intent(arm, i, rx))
+        node.queryable(self.ctl_key, self.on_ctl)
         node.every(self.tick_s, self.failsafe)
 
     def on_intent(self, arm: str, intent: Intent, rx_ns: int) -> None:
@@ -66,7 +68,7 @@ class ArbiterService(Service):
         if out is None and self.arbiter.refused:
             self.dropped[self.arbiter.reason or "rejected"] += 1
             if self.arbiter.reason == SECOND_SOURCE:
-                announce_second_source(log, self.name, ns_of(self.node), self.arbiter.sources, h.source)
+                announce_second_source(log, self.name, self.ns, self.arbiter.sources, h.source)
         self.publish(out)
 
     def failsafe(self, now_ns: int | None = None) -> float:
@@ -79,8 +81,8 @@ class ArbiterService(Service):
     def publish(self, out: Output | None) -> None:
         if out is None:
             return
-        assert self.node is not None
-        self.node.publish(keys.msf(self.node.ns), to_scale(out))
+        assert self.node is not None, "not wired"
+        self.node.publish(self.msf_key, to_scale(out))
         if not out.failsafe:
             self.latency.add((time.time_ns() - out.stamp_ns) / 1000.0)
         self.last = out
@@ -88,7 +90,7 @@ class ArbiterService(Service):
     def on_ctl(self, query: Query) -> None:
         ok, text = self.choice.request(query.payload or b"")
         if ok:
-            query.reply(keys.ctl(ns_of(self.node), "arbiter"), json.dumps({"estimator": text}))
+            query.reply(self.ctl_key, json.dumps({"estimator": text}))
         else:
             query.reply_err(text)
 
@@ -101,11 +103,6 @@ class ArbiterService(Service):
             out.update(msf=round(o.msf, 4), msf_left=round(o.msf_left, 4), msf_right=round(o.msf_right, 4),
                        failsafe=int(o.failsafe))
         return out
-
-
-def ns_of(node: Node | None) -> str:
-    assert node is not None, "the service is not wired"
-    return node.ns
 
 
 def main(settings: Settings, duration_s: float | None = None, composition: Composition | None = None) -> None:
