@@ -13,7 +13,7 @@ from sims.messages import Intent, ModelUpdate
 from sims.model import load_model
 from sims.profiles import save as save_profile
 from sims.runtime import Node
-from tests.conftest import run_cli
+from tests.conftest import pipeline, run_cli
 from tests.test_live import Watch
 
 pytestmark = pytest.mark.integration
@@ -76,11 +76,8 @@ def test_trainer_refits_and_estimator_swaps_without_a_gap(bus, tmp_path) -> None
 def test_arbiter_follows_the_estimator_named_by_ctl(bus) -> None:
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
-        for arm in ("left", "right"):
-            bus.start("run", "feature-extractor", "--arm", arm)
-            bus.start("run", "intent-estimator", "--arm", arm, "--impl", "fcm")
-            bus.start("run", "intent-estimator", "--arm", arm, "--impl", "fixed")
-        bus.start("run", "msf-arbiter")
+        for argv in pipeline(impls=["fixed"]):  # fcm drives, fixed runs beside it
+            bus.start(*argv)
         assert watch.wait_for(lambda: len(watch.stats) >= 7, 30), sorted(watch.stats)
         bus.start("run", "bridge", "--source", "sim", "--seed", "1")
         assert watch.wait_for(lambda: any(s.msf > 0.25 for s in watch.scales), 30), "fcm moves the MSF"
