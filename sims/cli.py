@@ -1,4 +1,8 @@
-"""The ``sims`` command line. Parsing only: every command calls a typed ``main``."""
+"""The ``sims`` command line. Parsing only: every command calls a typed ``main``.
+
+Each command imports what it runs when it runs (the imports inside ``dispatch``): a
+service's process (``sims run``) then never loads what only the tools use (matplotlib,
+the study, the bench, Foxglove's server), and ``sims --help`` stays quick."""
 
 from __future__ import annotations
 
