@@ -6,11 +6,16 @@ from __future__ import annotations
 import json
 import threading
 import time
+from importlib.util import find_spec
 
+import msgpack
 import pytest
 import zenoh
 
-from sims.bench import _peer_entry, compare, live, peers, relay, scale
+from sims.bench import _peer_entry, compare, levers, live, peers, relay, scale
+from sims.codec import decode, encode
+from sims.errors import DecodeError
+from sims.messages import Header, KinematicsFrame
 from sims.config import load_settings
 from sims.runtime import free_port, zenoh_config
 
@@ -138,3 +143,22 @@ def test_compare_reports_ratios_not_times() -> None:
     assert a["scale via router, p99 of 8 over 1"] == 3.0
     assert compare.losses(new)["live 100 Hz processes, lost"] == 3
     assert compare.table(old, new).row_count == len(a) + len(compare.losses(new))
+
+
+@pytest.mark.skipif(find_spec("msgspec") is None, reason="msgspec not installed")
+def test_the_decode_levers_native_decoder_is_as_strict_as_the_codec() -> None:
+    structs, models = levers._native_decoder()
+    frame = live._frames(100.0, 2)[1].model_copy(update={"header": Header(seq=1, stamp_ns=5)})
+    good = encode(frame)
+    assert models(good) == decode(good, KinematicsFrame)
+    obj = msgpack.unpackb(good)
+    bad = [dict(obj, extra=1), dict(obj, header={**obj["header"], "seq": -1}),
+           dict(obj, header={**obj["header"], "schema_version": 2}),
+           dict(obj, left={**obj["left"], "leader": {**obj["left"]["leader"], "position": [0.0, 0.0]}}),
+           dict(obj, right={**obj["right"], "follower": {**obj["right"]["follower"], "position": [0.0, float("nan"), 0.0]}})]
+    for b in bad:
+        data = msgpack.packb(b)
+        with pytest.raises(DecodeError):
+            decode(data, KinematicsFrame)
+        with pytest.raises(ValueError):  # msgspec.ValidationError is a ValueError
+            structs(data)

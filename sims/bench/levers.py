@@ -1,0 +1,157 @@
+"""The levers the profile named, each measured alone, before and after side by side in
+one run (interleaved): ``python -m sims.bench.levers decode|hops|switch [RUNS]``.
+
+- ``decode``: a native one-pass decoder for the hot message (msgspec, a KinematicsFrame
+  with the same rules: fields, shapes, ranges, the schema version, finite numbers)
+  against the codec's msgpack and pydantic, hot (a tight loop) and cold (one frame per
+  10 ms, as at 100 Hz); once building the pydantic models the services take, once
+  leaving msgspec's structs (what a service rewritten on them would see).
+- ``hops``: what one Zenoh hop fewer saves, the bound of "fewer hops per arm": the bare
+  relay chain with 4 hops and with 3, as processes, at 100 Hz and 1 kHz.
+- ``switch``: the interpreter's switch interval (5 ms by default: a thread that wants the
+  interpreter lock may wait that long for one that holds it), 5 ms against 0.5 ms, for
+  the pipeline itself at 100 Hz and 1 kHz, in processes and in one process.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from sims.bench import _pct, live
+from sims.codec import decode, encode
+from sims.messages import ArmKinematics, Header, KinematicsFrame, Side
+from sims.runtime import free_port
+
+
+def _native_decoder():  # noqa: ANN202 - msgspec's structs, built only when asked for
+    import msgspec
+
+    from sims.bench.native import ArmS, FrameS, SideS
+
+    dec = msgspec.msgpack.Decoder(FrameS)
+    fin = math.isfinite
+
+    def finite(a: ArmS) -> bool:  # msgspec has no allow_inf_nan: checked after
+        sides = (a.leader, a.follower)
+        return (all(all(map(fin, s.position)) and all(map(fin, s.rotation))
+                    and (s.velocity is None or all(map(fin, s.velocity))) for s in sides)
+                and (a.gripper is None or fin(a.gripper)))
+
+    def structs(data: bytes) -> FrameS:
+        f = dec.decode(data)
+        if not (finite(f.left) and finite(f.right)):
+            raise ValueError("not finite")
+        return f
+
+    def side(s: SideS) -> Side:
+        return Side.model_construct(position=s.position, rotation=s.rotation, velocity=s.velocity)
+
+    def arm(a: ArmS) -> ArmKinematics:
+        return ArmKinematics.model_construct(leader=side(a.leader), follower=side(a.follower),
+                                             following=a.following, gripper=a.gripper)
+
+    def models(data: bytes) -> KinematicsFrame:
+        f = structs(data)
+        h = f.header
+        return KinematicsFrame.model_construct(
+            header=Header.model_construct(seq=h.seq, stamp_ns=h.stamp_ns, schema_version=1, source=h.source),
+            left=arm(f.left), right=arm(f.right), clutch=f.clutch, stale=f.stale, phase=f.phase)
+
+    return structs, models
+
+
+def decode_lever(runs: int = 3) -> dict:
+    try:
+        structs, models = _native_decoder()
+    except ImportError:
+        return {"not_run": "msgspec is not installed (pip install 'sims[bench]')"}
+    frames = [encode(f.model_copy(update={"header": Header(seq=k, stamp_ns=time.time_ns())}))
+              for k, f in enumerate(live._frames(100.0, 300))]
+    assert models(frames[3]) == decode(frames[3], KinematicsFrame)
+    ways = {"msgpack + pydantic (the codec)": lambda b: decode(b, KinematicsFrame),
+            "msgspec, building the pydantic models": models, "msgspec structs alone": structs}
+
+    def timed(fn, cold: bool) -> tuple[float, float]:  # noqa: ANN001
+        out = []
+        for b in frames:
+            if cold:
+                time.sleep(0.01)
+            t = time.perf_counter_ns()
+            fn(b)
+            out.append((time.perf_counter_ns() - t) / 1000)
+        return statistics.median(out), _pct(out, 0.99)
+
+    result = {}
+    for cold in (False, True):
+        got: dict[str, list] = {k: [] for k in ways}
+        for _ in range(runs):
+            for name, fn in ways.items():
+                got[name].append(timed(fn, cold))
+        for name, v in got.items():
+            result[f"{'cold' if cold else 'hot'}, {name}"] = {
+                "p50_us": round(statistics.median(x[0] for x in v), 1), "p99_us": round(statistics.median(x[1] for x in v), 1)}
+    return result
+
+
+def hops_lever(runs: int = 3) -> dict:
+    result = {}
+    for rate, seconds in ((100.0, 5.0), (1000.0, 4.0)):
+        got: dict[int, list] = {4: [], 3: []}
+        for _ in range(runs):
+            for hops in got:
+                live.HOPS = hops
+                r = live.floor("processes", rate, seconds, free_port())
+                got[hops].append((_pct(r.latency_us, 0.5), _pct(r.latency_us, 0.99), r.sent - r.received))
+        live.HOPS = 4
+        for hops, v in got.items():
+            result[f"{rate:g} Hz, {hops} hops"] = {"p50_us": round(statistics.median(x[0] for x in v)),
+                                                   "p99_us": round(statistics.median(x[1] for x in v)),
+                                                   "lost": sum(x[2] for x in v)}
+    return result
+
+
+def switch_lever(runs: int = 3) -> dict:
+    result = {}
+    with tempfile.TemporaryDirectory() as d:
+        # every process the bench starts sets its switch interval from the environment
+        (Path(d) / "sitecustomize.py").write_text(
+            "import os, sys\nif os.environ.get('SIMS_BENCH_SWITCH'):\n"
+            "    sys.setswitchinterval(float(os.environ['SIMS_BENCH_SWITCH']))\n")
+        os.environ["PYTHONPATH"] = os.pathsep.join([d, *filter(None, [os.environ.get("PYTHONPATH")])])
+        for mode in ("processes", "in_process"):
+            for rate, seconds in ((100.0, 5.0), (1000.0, 4.0)):
+                got: dict[str, list] = {"5 ms": [], "0.5 ms": []}
+                for _ in range(runs):
+                    for name, value in (("5 ms", ""), ("0.5 ms", "0.0005")):
+                        os.environ["SIMS_BENCH_SWITCH"] = value
+                        r = live.pipeline(mode, rate, seconds, free_port())
+                        got[name].append((_pct(r.latency_us, 0.5), _pct(r.latency_us, 0.99), r.sent - r.received,
+                                          sum(c["cpu_pct"] for c in r.cpu)))
+                for name, v in got.items():
+                    result[f"{mode} {rate:g} Hz, switch interval {name}"] = {
+                        "p50_us": round(statistics.median(x[0] for x in v)),
+                        "p99_us": round(statistics.median(x[1] for x in v)),
+                        "p99s_us": [round(x[1]) for x in v], "lost": sum(x[2] for x in v),
+                        "cpu_pct": round(statistics.median(x[3] for x in v), 1)}
+    os.environ.pop("SIMS_BENCH_SWITCH", None)
+    return result
+
+
+LEVERS = {"decode": decode_lever, "hops": hops_lever, "switch": switch_lever}
+
+
+def main(argv: list[str]) -> int:
+    name, *rest = argv or ["decode"]
+    print(json.dumps({name: LEVERS[name](int(rest[0]) if rest else 3)}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
