@@ -9,14 +9,21 @@ printed as one table and written to ``bench.json``.
   hops (the floor) and bare relays in the pipeline's own shape (the shaped floor: five,
   fan-out and join included); the first 2 s of each run (discovery, warm-up) are
   excluded;
+- peers: the same bare 4-hop relay chain on Cyclone DDS (the DDS under ROS 2) and on a
+  dora-rs dataflow (sims/bench/peers.py), interleaved with the pipeline's runs; bench.json's
+  ``peers`` list, or why one did not run (``not_run``);
 - cpu: percent of one core and RSS per service at 60 Hz and 1 kHz;
 - subscriber_cpu: what one Zenoh subscriber costs at 60 Hz with no work at all (no
   Python; an empty callback; a bare relay), the scale for the per-service CPU;
+- scale: 1, 2, 4 and 8 pipelines (namespaces) through one router and as peers at
+  100 Hz: p50/p99, loss, the router's CPU (sims/bench/scale.py);
 - trainer: refit time on 10 minutes of 60 Hz data, and the estimator's latency with
   and without a refit running beside it.
 
 Latency and CPU figures are medians over ``runs`` runs; the percentiles within a run
-are over all its samples.
+are over all its samples. A progress bar says what runs and how long is left;
+``compare`` (``sims bench --compare OLD.json``) prints the change from an earlier run in
+ratios (sims/bench/compare.py); sims/bench/markdown.py prints the README's tables.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ import os
 import platform
 import statistics
 import time
-from importlib.metadata import version
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from rich.console import Console
@@ -64,6 +71,13 @@ def _cpu_medians(results: list, mode: str, rate: float) -> list[dict]:  # noqa: 
                     "cpu_pct": round(statistics.median(v["cpu_pct"] for v in vals), 2),
                     "rss_mb": round(statistics.median(v["rss_mb"] for v in vals), 1)})
     return out
+
+
+def _version(package: str) -> str | None:
+    try:
+        return version(package)
+    except PackageNotFoundError:
+        return None
 
 
 def machine() -> dict:
@@ -104,7 +118,10 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
     from sims.bench import live, offline, peers, scale
 
     console = Console(stderr=True, width=170)
-    result: dict = {"machine": machine(), "runs": runs, "warmup_s": live.WARMUP_S}
+    t0 = time.monotonic()
+    result: dict = {"machine": {**machine(), "load_start": [round(x, 2) for x in os.getloadavg()],
+                                "peers": {p: _version(p) for p in ("cyclonedds", "dora-rs")}},
+                    "runs": runs, "warmup_s": live.WARMUP_S}
     reasons = {(s, m): _peer_reason(s, m) for s in peers.SYSTEMS for m in MODES}
     # every step with what it should take, so that the bar says how long is left
     start_s = 4.0
@@ -203,6 +220,9 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                                  "estimator_latency": [tr.estimator_latency(port + 10 + k, 20.0, with_refit=w)
                                                        for k, w in enumerate((False, True))]}
             done("trainer")
+    # the machine is shared: what else ran shows in the load (1, 5, 15 minute averages)
+    result["machine"]["load_end"] = [round(x, 2) for x in os.getloadavg()]
+    result["machine"]["seconds"] = round(time.monotonic() - t0)
     out.write_text(json.dumps(result, indent=2) + "\n")
     console.print(render(result))
     if compare is not None:
