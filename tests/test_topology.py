@@ -46,3 +46,26 @@ def test_adding_a_service_is_one_entry(monkeypatch) -> None:  # noqa: ANN001
 def test_the_bridges_sources_and_the_secure_identities_are_the_tables() -> None:
     assert tuple(BRIDGE_SOURCES) == topology.SOURCES
     assert set(secure.SERVICES) == set(topology.NAMES)
+
+
+def test_no_service_imports_another_and_nothing_imports_a_services_adapter() -> None:
+    """Services depend on the core (sims/), never on each other; the tools on top use the
+    services' pure cores, never their adapters (service.py)."""
+    import ast
+
+    repo = Path(__file__).resolve().parent.parent
+
+    def imports(path: Path) -> set[str]:
+        tree = ast.parse(path.read_text())
+        out = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        return out | {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+
+    for folder in (repo / "services").iterdir():
+        if not folder.is_dir() or folder.name.startswith("_"):
+            continue
+        for path in folder.glob("*.py"):
+            others = {m for m in imports(path) if m.startswith("services.") and not m.startswith(f"services.{folder.name}")}
+            assert not others, f"{path.relative_to(repo)} imports {sorted(others)}"
+    for path in [*(repo / "sims").rglob("*.py"), *(repo / "bridge_dvrk").rglob("*.py")]:
+        adapters = {m for m in imports(path) if m.startswith("services.") and m.endswith(".service")}
+        assert not adapters, f"{path.relative_to(repo)} imports {sorted(adapters)}"
