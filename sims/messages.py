@@ -121,7 +121,7 @@ class FcmModel(Message):
     are normalised by their sum, so they are unit values for any such weights); every
     centre in [0, 1], the features' range, strictly increasing. The one definition of a
     valid model: model files, the settings' overrides, the trainer and the hot swap all
-    validate through it (``services/intent_estimator/fcm.validate_model``)."""
+    validate through it (``sims/model.py: validate_model``)."""
 
     version: int = Field(ge=0)
     m: float = Field(gt=1.0)
