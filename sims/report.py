@@ -122,6 +122,13 @@ def load_trace(path: Path, settings: Settings) -> Trace:
     else:
         origin = f"offline pipeline (estimator {settings.arbiter_estimator}; the recording has no intent/msf)"
         _run_offline(frames, settings, scores, labels, msf_arm, msf)
+    return _trace(frames, scores, labels, msf_arm, msf, origin, list(reader.warnings), dict(reader.metadata),
+                  {a: sorted({it.model_version for it in intents.get(impl or "", []) if it.arm == a}) for a in ARMS})
+
+
+def _trace(frames: list[KinematicsFrame], scores: dict[str, np.ndarray], labels: dict[str, np.ndarray],
+           msf_arm: dict[str, np.ndarray], msf: np.ndarray, origin: str, warnings: list[str],
+           metadata: dict[str, dict[str, str]], model_versions: dict[str, list[int]]) -> Trace:
     return Trace(
         stamp_ns=np.array([f.header.stamp_ns for f in frames], dtype=np.int64),
         seq=np.array([f.header.seq for f in frames], dtype=np.int64),
@@ -129,9 +136,7 @@ def load_trace(path: Path, settings: Settings) -> Trace:
         phase=[f.phase for f in frames],
         follower={a: np.array([f.arm(a).follower.position for f in frames]) for a in ARMS},
         scores=scores, labels=labels, msf_arm=msf_arm, msf=msf, origin=origin,
-        warnings=list(reader.warnings), metadata=dict(reader.metadata),
-        model_versions={a: sorted({it.model_version for it in intents.get(impl or "", []) if it.arm == a})
-                        for a in ARMS},
+        warnings=warnings, metadata=metadata, model_versions=model_versions,
     )
 
 
@@ -162,18 +167,10 @@ def _bag_trace(path: Path, settings: Settings) -> Trace:
     msf = np.full(n, np.nan)
     _run_offline(frames, settings, scores, labels, msf_arm, msf)
     fmt = "rosbag2" if bag.has_clutch else "rosbag2 without a clutch topic"
-    return Trace(
-        stamp_ns=np.array([f.header.stamp_ns for f in frames], dtype=np.int64),
-        seq=np.array([f.header.seq for f in frames], dtype=np.int64),
-        clutch=np.array([f.clutch for f in frames], dtype=bool),
-        phase=[f.phase for f in frames],
-        follower={a: np.array([f.arm(a).follower.position for f in frames]) for a in ARMS},
-        scores=scores, labels=labels, msf_arm=msf_arm, msf=msf,
-        origin=f"offline pipeline (estimator {settings.arbiter_estimator}) over the ROS 2 bag's dVRK topics",
-        warnings=[f"dropped {k}: {v}" for k, v in sorted(bag.dropped.items())],
-        metadata={"sims": {"format": fmt, "rate_hz": str(bag.rate_hz)}},
-        model_versions={a: [] for a in ARMS},
-    )
+    return _trace(frames, scores, labels, msf_arm, msf,
+                  f"offline pipeline (estimator {settings.arbiter_estimator}) over the ROS 2 bag's dVRK topics",
+                  [f"dropped {k}: {v}" for k, v in sorted(bag.dropped.items())],
+                  {"sims": {"format": fmt, "rate_hz": str(bag.rate_hz)}}, {a: [] for a in ARMS})
 
 
 def _clean(x: Any) -> Any:

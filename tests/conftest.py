@@ -104,6 +104,16 @@ class Served:
         return cond()
 
 
+def wait_until(cond, timeout: float, step: float = 0.1) -> bool:  # noqa: ANN001
+    """Poll ``cond`` until it holds or ``timeout`` seconds pass; its last value."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
 def run_cli(*argv: str, timeout: float = 120, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "sims", *argv], capture_output=True, text=True, timeout=timeout, cwd=cwd

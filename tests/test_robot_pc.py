@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import wait_until
 from tests.test_multihost import can_netns, sh
 
 pytestmark = pytest.mark.integration
@@ -134,13 +135,8 @@ def hosts(tmp_path):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
-def _until(cond, timeout: float, step: float = 0.2) -> bool:  # noqa: ANN001
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
+def _until(cond, timeout: float) -> bool:  # noqa: ANN001
+    return wait_until(cond, timeout, step=0.2)
 
 
 def test_console_pc_drives_the_robot_pc(hosts, tmp_path) -> None:

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from sims.runtime import Node
-from tests.conftest import free_port, run_cli
+from tests.conftest import free_port, run_cli, wait_until
 from tests.test_live import Watch, _children
 
 pytestmark = pytest.mark.integration
@@ -25,13 +25,6 @@ def lines_of(text: str) -> list[str]:
     return [line for line in text.splitlines() if line.strip()]
 
 
-def wait_until(cond, timeout: float, step: float = 0.1) -> bool:  # noqa: ANN001
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
 
 
 def test_conflicting_endpoints_are_refused_in_one_line(bus) -> None:
