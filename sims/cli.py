@@ -265,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--condition", action="append", default=[], metavar="NAME=SETTINGS",
                    help="one more condition: a name and a settings file (repeatable)")
     p.add_argument("--no-plots", dest="plots", action="store_false", help="table and JSON only")
+    p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="run the SIMS condition over a grid of settings (repeatable: the product) on the same "
+                        "participants and draws, and report collisions against completion time (docs/study.md)")
     p.add_argument("--live", action="store_true",
                    help="run the SIMS conditions on the live services over Zenoh (composed in this process, "
                         "in lockstep), not the pure classes")
@@ -397,7 +400,7 @@ def dispatch(args: argparse.Namespace) -> int:
 
         return study_command(settings, args.out, args.study_config, participants=args.participants,
                              repetitions=args.repetitions, seed=args.seed, tasks=args.tasks,
-                             conditions=args.condition, plots=args.plots, live=args.live)
+                             conditions=args.condition, plots=args.plots, live=args.live, sweep=args.sweep)
     if args.command == "foxglove":
         if args.write_layout is not None:
             from sims.foxglove.layout import write_layout

@@ -20,11 +20,14 @@ from sims.study.tasks import Corridor, CollisionMonitor, Cylinder, Goal, Step, T
 from sims.study.teleop import Teleop, shaft_rotation
 
 TASKS = ("peg_transfer", "knot_tying", "suturing")
+# the tests' peg transfers (and calibrations) move 2 rings, not the paper's 6: the same
+# steps, a third of the run time
+SHORT = Path(__file__).with_name("study_short.toml")
 
 
 @pytest.fixture(scope="module")
 def config():
-    return load_study_config(calibration_trials=0)
+    return load_study_config(SHORT, calibration_trials=0)
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +113,7 @@ def test_collisions_are_counted_once_per_contact_and_by_kind() -> None:
 @pytest.mark.parametrize("task_name", TASKS)
 def test_operator_completes_every_task_under_every_condition(task_name, config, conditions) -> None:
     task = build_task(task_name, config)
-    people = runner.participants(load_study_config(participants=3, calibration_trials=0))
+    people = runner.participants(load_study_config(SHORT, participants=3, calibration_trials=0))
     for person in people:
         for cond in conditions:
             for seed in (0, 1):
@@ -146,12 +149,12 @@ def test_fixed_condition_without_pipeline_equals_the_pipeline(config, conditions
 
 
 def test_study_is_deterministic_per_seed(settings) -> None:
-    cfg = load_study_config(participants=2, repetitions=1, tasks=["suturing"], calibration_trials=1)
+    cfg = load_study_config(SHORT, participants=2, repetitions=1, tasks=["suturing"], calibration_trials=1)
     a = runner.run_study(settings, cfg)
     b = runner.run_study(settings, cfg)
     assert [t.as_dict() for t in a.trials] == [t.as_dict() for t in b.trials]
     assert [c.as_dict() for c in a.calibrations] == [c.as_dict() for c in b.calibrations]
-    other = runner.run_study(settings, load_study_config(participants=2, repetitions=1, tasks=["suturing"],
+    other = runner.run_study(settings, load_study_config(SHORT, participants=2, repetitions=1, tasks=["suturing"],
                                                           calibration_trials=1, seed=1))
     assert [t.as_dict() for t in other.trials] != [t.as_dict() for t in a.trials]
 
@@ -182,16 +185,21 @@ def test_cli_runs_a_tiny_study_headless(tmp_path: Path, capsys) -> None:
     other = tmp_path / "wide.toml"
     other.write_text("msf_max = 0.5\n")
     out = tmp_path / "out"
-    rc = main(["study", "--out", str(out), "--participants", "2", "--repetitions", "1",
+    rc = main(["study", "--out", str(out), "--participants", "2", "--repetitions", "1", "--study-config", str(SHORT),
                "--condition", f"SIMS wide={other}"])
     assert rc == 0
     text = capsys.readouterr().out
     assert text.startswith("SIMULATION")
-    for name in ("Peg transfer", "Knot tying", "Suturing", "fixed 0.2", "fixed 0.4", "SIMS wide", "not found"):
+    for name in ("Peg transfer", "Knot tying", "Suturing", "fixed 0.2", "fixed 0.4", "SIMS wide", "paper",
+                 "[calibration task]", "[held out]", "Orderings that agree with the paper's"):
         assert name in text
+    assert "101.5 ± 31.7" in text  # the paper's peg transfer time at the small MSF, beside ours
     assert (out / "table.txt").read_text() == text
     data = json.loads((out / "study.json").read_text())
-    assert data["simulation"] is True and data["paper"]["table_values"] is None
+    assert data["simulation"] is True and data["paper"]["condition_rows"] == {
+        "fixed 0.2": "small_msf", "fixed 0.4": "large_msf", "SIMS": "sims"}
+    assert set(data["comparison"]) == set(TASKS) and data["calibration_role"]["peg_transfer"] == "calibration task"
+    assert set(data["collisions"]["peg_transfer"]) == {"fixed 0.2", "fixed 0.4", "SIMS", "SIMS wide"}
     assert len(data["trials"]) == 2 * 3 * 4
     assert all(t["completed"] for t in data["trials"])
     assert set(data["table"]) == set(TASKS)
@@ -273,9 +281,148 @@ def test_cli_live_study_writes_what_it_ran_on(tmp_path: Path, capsys) -> None:
 
     out = tmp_path / "out"
     rc = main(["study", "--out", str(out), "--participants", "1", "--repetitions", "1", "--tasks", "suturing",
-               "--no-plots", "--live", "--connect", f"tcp/127.0.0.1:{free_port()}", "--namespace", "clistudy"])
+               "--study-config", str(SHORT), "--no-plots", "--live", "--connect", f"tcp/127.0.0.1:{free_port()}",
+               "--namespace", "clistudy"])
     assert rc == 0
     assert "on the live services" in capsys.readouterr().err
     data = json.loads((out / "study.json").read_text())
     assert data["pipeline"] == "live services over Zenoh"
     assert len(data["trials"]) == 3 and all(t["completed"] for t in data["trials"])
+
+
+# -- the paper beside the simulation: the comparison's arithmetic --------------------------------
+
+from sims.study import analysis, sweep  # noqa: E402
+from sims.study import table as study_table  # noqa: E402
+
+
+def test_ordering_groups_equal_means_and_agreement_allows_the_papers_ties() -> None:
+    assert study_table.ordering({"a": 1.0, "b": 0.0, "c": 1.0}) == (("b",), ("a", "c"))
+    assert study_table.ordering({"a": None, "b": 0.0}) is None
+    paper = {"small": 0.42, "large": 1.50, "sims": 0.17}
+    assert study_table.ordering_agrees({"small": 0.3, "large": 0.9, "sims": 0.1}, paper) is True
+    assert study_table.ordering_agrees({"small": 0.3, "large": 0.9, "sims": 0.9}, paper) is False  # sims = large
+    assert study_table.ordering_agrees({"small": 0.3, "large": 0.9, "sims": 0.5}, paper) is False
+    tie = {"small": 1.70, "large": 1.94, "sims": 1.94}  # the paper's peg transfer path lengths
+    assert study_table.ordering_agrees({"small": 1.0, "large": 2.0, "sims": 1.9}, tie) is True
+    assert study_table.ordering_agrees({"small": 1.0, "large": 1.9, "sims": 2.0}, tie) is True
+    assert study_table.ordering_agrees({"small": 2.0, "large": 1.9, "sims": 2.1}, tie) is False
+    assert study_table.ratio(0.17, 1.50) == pytest.approx(0.11333, abs=1e-5)
+    assert study_table.ratio(0.8, 0.0) is None and study_table.ratio(None, 1.0) is None
+
+
+def test_compare_gives_both_sides_orderings_and_sims_over_fixed() -> None:
+    def cell(mean: float) -> dict:
+        return {"mean": mean, "sd": 0.0, "n": 4}
+
+    table = {"suturing": {name: {key: cell(v) for key in study_table.PAPER_METRICS}
+                          for name, v in (("fixed 0.2", 2.0), ("fixed 0.4", 4.0), ("SIMS", 1.0))}}
+    paper = {"rows": {"stitching": {row: {k: [v, 0.5] for k in study_table.PAPER_METRICS.values()}
+                                    for row, v in (("small_msf", 0.25), ("large_msf", 0.75), ("sims", 0.17))}}}
+    rows = {"fixed 0.2": "small_msf", "fixed 0.4": "large_msf", "SIMS": "sims"}
+    c = study_table.compare(table, paper, rows)["suturing"]["collisions"]
+    assert c["paper"]["fixed 0.4"] == {"mean": 0.75, "sd": 0.5}
+    assert c["ordering"]["simulated"] == (("SIMS",), ("fixed 0.2",), ("fixed 0.4",))
+    assert c["ordering"]["paper"] == (("SIMS",), ("fixed 0.2",), ("fixed 0.4",))
+    assert c["ordering"]["agrees"] is True
+    assert c["sims_over_fixed"]["fixed 0.2"]["simulated"] == pytest.approx(0.5)  # 1 / 2
+    assert c["sims_over_fixed"]["fixed 0.4"]["simulated"] == pytest.approx(0.25)  # 1 / 4
+    assert c["sims_over_fixed"]["fixed 0.2"]["paper"] == pytest.approx(0.68)  # 0.17 / 0.25
+    assert c["sims_over_fixed"]["fixed 0.4"]["paper"] == pytest.approx(0.17 / 0.75)
+
+
+def test_aggregate_is_mean_and_population_sd_over_all_trials(config, conditions) -> None:
+    people = runner.participants(load_study_config(participants=2))
+    trials = []
+    for person, values in zip(people, ((0, 1), (1, 2))):  # collisions 0, 1, 1, 2: mean 1, sd sqrt(0.5)
+        for rep, v in enumerate(values):
+            trials.append(runner.Trial(person.index, "suturing", conditions[0].name, rep, rep, True, v, v, 0, 0,
+                                       10.0 + v, 1.0, None, 0.2, 0.2, 0.2, 1))
+    result = runner.StudyResult(load_study_config(participants=2, tasks=["suturing"]), conditions[:1], people,
+                                trials, 0.0)
+    stat = study_table.aggregate(result)["suturing"][conditions[0].name]
+    assert stat["collisions"] == {"mean": 1.0, "sd": pytest.approx(math.sqrt(0.5)), "n": 4}
+    assert stat["time_s"]["mean"] == pytest.approx(11.0)
+    assert stat["msj"] == {"mean": None, "sd": None, "n": 0}
+
+
+def test_the_papers_table_is_complete_and_its_abstracts_83_percent_is_its_rows() -> None:
+    paper = study_table.load_paper()
+    for task in study_table.PAPER_TASKS.values():
+        for row in ("small_msf", "large_msf", "sims"):
+            assert set(paper["rows"][task][row]) == set(study_table.PAPER_METRICS.values())
+    # the abstract's "mean reduction of 83%": SIMS against the large MSF, per task, averaged
+    cuts = [1 - paper["rows"][t]["sims"]["collisions"][0] / paper["rows"][t]["large_msf"]["collisions"][0]
+            for t in study_table.PAPER_TASKS.values()]
+    assert np.mean(cuts) == pytest.approx(0.83, abs=0.005)
+
+
+# -- the collisions' context --------------------------------------------------------------------
+
+
+def test_collision_context_reads_the_second_before_each_event() -> None:
+    t = np.arange(0, 2.0 + 1e-9, 0.25)  # 0, 0.25, ..., 2.0
+    msf = np.array([0.2, 0.2, 0.2, 0.2, 0.25, 0.3, 0.35, 0.4, 0.4])
+    labels = {"left": np.array([-1, 0, 0, 0, 2, 2, 2, 1, 1], dtype=np.int8),
+              "right": np.full(9, 1, dtype=np.int8)}
+    goals = {a: [("over peg R1", "coarse")] * 2 + [("place ring 2 on peg R1", "fine")] * 7 for a in ("left", "right")}
+    own = {"left": np.full(9, 0.3), "right": msf}  # the right arm's MSF is the applied one
+    trace = runner.Trace(t, {}, msf, np.zeros(9, bool), ["fine"] * 9, [(1.75, "left", "surface")], labels, goals,
+                         own)
+    (e,) = analysis.collision_context(trace, window_s=1.0)
+    # the window (0.75, 1.75]: samples at 1.0, 1.25, 1.5, 1.75
+    assert e["msf"] == 0.4 and e["msf_mean"] == pytest.approx((0.25 + 0.3 + 0.35 + 0.4) / 4)
+    assert e["msf_min"] == 0.25 and e["msf_rise"] == pytest.approx(0.15)
+    assert e["arms"]["left"]["labels"] == {"fine": 0.0, "neutral": 0.25, "coarse": 0.75}
+    assert e["arms"]["left"]["goal"] == "place ring 2 on peg R1" and "right" not in e["arms"]
+    assert e["arms"]["left"]["goal_elapsed_s"] == pytest.approx(1.25)  # the goal began at t = 0.5 (msf 0.2)
+    assert e["arms"]["left"]["msf_at_goal_start"] == 0.2
+    trial = runner.Trial(0, "peg_transfer", "SIMS", 0, 0, True, 1, 1, 0, 0, 1.0, 1.0, None, 0.3, 0.2, 0.4, 1,
+                         collision_context=[e])
+    s = analysis.summarise([trial], "peg_transfer", "SIMS")
+    assert s["events"] == 1 and s["by_goal"] == {"place ring on peg": 1} and s["mostly_coarse_1s"] == 1.0
+    assert e["arms"]["left"]["own_msf"] == 0.3 and s["msf_set_by_other_arm"] == 1.0
+    assert s["msf_rise_since_goal_start"] == pytest.approx(0.2)
+
+
+# -- the sweep ----------------------------------------------------------------------------------
+
+
+def test_sweep_grid_parsing_pareto_and_pick() -> None:
+    grid = sweep.parse_sweep(["w_max=0.2,0.5", "weights=[1,1,0],[1,1,1]"])
+    assert grid == {"w_max": [0.2, 0.5], "weights": [[1, 1, 0], [1, 1, 1]]}
+    assert len(sweep.points(load_settings(), grid)) == 4
+    for bad in ("w_max", "w_max=", "w_max=0.2,,0.3"):
+        with pytest.raises(ConfigError, match="--sweep"):
+            sweep.parse_sweep([bad])
+    with pytest.raises(ConfigError, match="w_max"):
+        sweep.points(load_settings(), {"w_max": ["fast"]})
+    assert sweep.pareto([(1.0, 10.0), (2.0, 5.0), (2.0, 11.0), (1.0, 10.0)]) == [True, True, False, True]
+    rows = [{"collisions": 0.5, "time_s": 70.0}, {"collisions": 0.2, "time_s": 90.0}, {"collisions": 0.5, "time_s": 65.0}]
+    fixed = {"small": {"time_s": 100.0}, "large": {"time_s": 60.0}}
+    assert sweep.pick(rows, fixed, 0.5) == 2  # limit 80 s: rows 0 and 2 tie on collisions, 2 is faster
+    assert sweep.pick(rows, fixed, 0.75) == 1  # limit 90 s
+    assert sweep.pick(rows, fixed, 0.0) is None
+
+
+def test_sweep_point_equal_to_the_default_reproduces_the_studys_trials_bit_for_bit(settings) -> None:
+    cfg = load_study_config(SHORT, participants=1, repetitions=1, tasks=["suturing"], calibration_trials=1)
+    study = runner.run_study(settings, cfg)
+    got = sweep.run_sweep(settings, cfg, {"w_max": [settings.w_max, 0.1]}, workers=1, progress=False)
+    by_cond = {c: [t.as_dict() for t in study.trials if t.condition == c] for c in ("SIMS", "fixed 0.2", "fixed 0.4")}
+    assert got["points"][0]["trial_list"] == by_cond["SIMS"]
+    assert got["points"][1]["trial_list"] != by_cond["SIMS"]
+    assert got["fixed"]["fixed 0.2"]["time_s"] == by_cond["fixed 0.2"][0]["time_s"]
+
+
+def test_cli_sweep_draws_the_trade_off(tmp_path: Path, capsys) -> None:
+    rc = main(["study", "--out", str(tmp_path), "--participants", "1", "--repetitions", "1", "--tasks", "suturing",
+               "--study-config", str(SHORT), "--sweep", "w_max=0.3,0.5"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "rule: fewest collisions" in text and "picked:" in text
+    data = json.loads((tmp_path / "sweep.json").read_text())
+    assert [p["values"] for p in data["points"]] == [{"w_max": 0.3}, {"w_max": 0.5}]
+    assert (tmp_path / "pareto.png").stat().st_size > 10_000
+    rc = main(["study", "--out", str(tmp_path), "--sweep", "w_max=0.3", "--live"])
+    assert rc == 2 and "\n" not in capsys.readouterr().err.strip()

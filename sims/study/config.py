@@ -134,8 +134,22 @@ class TasksSection(_Model):
     suturing: SuturingSection
 
 
+class CalibrationSection(_Model):
+    """Which task's fixed-MSF rows of Table I the operator model was fitted to; the
+    other tasks are held out (reported, never tuned on)."""
+
+    task: Literal["peg_transfer", "knot_tying", "suturing"]
+    fitted: tuple[str, ...]  # the [operator]/[teleop] keys fitted, for the record
+
+
+class SweepSection(_Model):
+    time_budget: float = Field(ge=0)  # the pick's time limit: large + this x (small - large)
+
+
 class StudyConfig(_Model):
     study: StudySection
+    calibration: CalibrationSection
+    sweep: SweepSection
     teleop: TeleopSection
     operator: OperatorSection
     tasks: TasksSection

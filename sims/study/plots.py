@@ -1,7 +1,7 @@
 """The study's figures (matplotlib, Agg: headless).
 
-- ``metrics.png``: each metric per task and condition, mean ± sd over participants, with
-  every participant's mean as a dot;
+- ``metrics.png``: each metric per task and condition, simulated beside the paper's
+  Table I, with the orderings' agreement and SIMS / fixed in each panel's title;
 - ``trajectories_{task}.png``: the example participant's first repetition in every
   condition: both jaws' 3-D paths coloured by the applied MSF with the task's pegs and
   the collisions marked (as the paper's trajectory figure), and below, the MSF over time
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from sims.errors import InputError
-from sims.study.table import METRICS, SIMULATION_NOTE, TASK_TITLES, aggregate
+from sims.study.table import METRICS, SIMULATION_NOTE, TASK_TITLES, aggregate, compare, load_paper, paper_rows
 from sims.study.tasks import build_task
 
 PHASE_COLOURS = {"fine": "#2b83ba", "neutral": "#e0e0e0", "coarse": "#d7191c", "clutch": "#fdae61"}
@@ -32,36 +32,72 @@ def _pyplot():  # noqa: ANN202
 
 
 def metrics_figure(result, path: Path) -> None:  # noqa: ANN001
+    """A row per task, a panel per metric: each condition's simulated mean ± sd (solid)
+    beside the paper's (hatched), a dot per participant's mean; the panel's title says
+    whether the orderings agree and gives SIMS / fixed, simulated and published. Mean
+    squared jerk is drawn relative to each side's fixed small MSF (the paper's unit and
+    filtering differ from ours)."""
     plt = _pyplot()
     table = aggregate(result)
+    rows = paper_rows(result)
+    comparison = compare(table, load_paper(), rows)
     tasks = list(result.config.study.tasks)
     names = [c.name for c in result.conditions]
-    fig, axes = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 4.2))
-    width = 0.8 / len(names)
-    x = np.arange(len(tasks))
-    for ax, (key, label, unit) in zip(axes, METRICS):
-        for j, name in enumerate(names):
-            colour = CONDITION_COLOURS[j % len(CONDITION_COLOURS)]
-            means = [table[t][name][key]["mean"] or 0.0 for t in tasks]
-            sds = [table[t][name][key]["sd"] or 0.0 for t in tasks]
-            xs = x - 0.4 + width * (j + 0.5)
-            ax.bar(xs, means, width, yerr=sds, capsize=3, color=colour, alpha=0.75, label=name)
-            for i, task in enumerate(tasks):
+    small = next((n for n, r in rows.items() if r == "small_msf"), None)
+    fig, axes = plt.subplots(len(tasks), len(METRICS), figsize=(3.6 * len(METRICS), 3.3 * len(tasks)),
+                             squeeze=False)
+    x = np.arange(len(names))
+    for row_axes, task in zip(axes, tasks):
+        cmp_task = comparison.get(task, {})
+        for ax, (key, label, unit) in zip(row_axes, METRICS):
+            c = cmp_task.get(key)
+            rel = key == "msj" and c is not None and small is not None
+            sim_ref = table[task][small][key]["mean"] if rel else 1.0
+            pub_ref = c["paper"][small]["mean"] if rel else 1.0
+            for j, name in enumerate(names):
+                colour = CONDITION_COLOURS[j % len(CONDITION_COLOURS)]
+                st = table[task][name][key]
+                if st["mean"] is not None:
+                    ax.bar(x[j] - 0.2, st["mean"] / sim_ref, 0.38, yerr=st["sd"] / sim_ref, capsize=2,
+                           color=colour, alpha=0.8, label="simulated" if j == 0 else None)
                 per = []
                 for person in result.participants:
                     vals = [getattr(tr, key) for tr in result.trials if tr.task == task and tr.condition == name
                             and tr.participant == person.index and getattr(tr, key) is not None]
                     if vals:
-                        per.append(np.mean(vals))
-                ax.scatter(np.full(len(per), xs[i]), per, s=8, color="black", zorder=3)
-        ax.set_xticks(x, [TASK_TITLES[t].split(" (")[0] for t in tasks], rotation=15)
-        ax.set_title(label)
-        ax.set_ylabel(unit)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(SIMULATION_NOTE, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+                        per.append(np.mean(vals) / sim_ref)
+                ax.scatter(np.full(len(per), x[j] - 0.2), per, s=6, color="black", zorder=3)
+                if c is not None and name in c["paper"]:
+                    pub = c["paper"][name]
+                    ax.bar(x[j] + 0.2, pub["mean"] / pub_ref, 0.38, yerr=pub["sd"] / pub_ref, capsize=2,
+                           color="white", edgecolor=colour, hatch="///", label="paper" if j == 0 else None)
+            ax.set_xticks(x, [n.removeprefix("fixed ") for n in names], fontsize=8)
+            title = label + (" (rel. to fixed small)" if rel else "")
+            if c is not None:
+                agree = {True: "order agrees", False: "ORDER DIFFERS", None: "order n/a"}[c["ordering"]["agrees"]]
+                ratios = "  ".join(
+                    f"S/{f.removeprefix('fixed ')}: {_r(v['simulated'])} vs {_r(v['paper'])}"
+                    for f, v in c["sims_over_fixed"].items())
+                title += f"\n{agree}; {ratios}"
+            ax.set_title(title, fontsize=7.5, color="black" if c is None or c["ordering"]["agrees"] else "#b2182b")
+            ax.set_ylabel("relative" if rel else unit, fontsize=8)
+            ax.tick_params(labelsize=7)
+        row_axes[0].annotate(TASK_TITLES[task] + _role(result, task), (-0.42, 0.5), xycoords="axes fraction",
+                             rotation=90, va="center", fontsize=10, fontweight="bold")
+    axes[0][0].legend(fontsize=7, loc="upper left")
+    fig.suptitle(f"{SIMULATION_NOTE}. Solid: simulated, mean ± sd over all trials, dots: participants' means; "
+                 "hatched: the paper's Table I. S/x: SIMS / fixed x, simulated vs paper", fontsize=9)
+    fig.tight_layout(rect=(0.03, 0, 1, 0.97))
+    fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def _r(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
+
+
+def _role(result, task: str) -> str:  # noqa: ANN001
+    return " (calibration)" if task == result.config.calibration.task else " (held out)"
 
 
 def trajectory_figure(result, task_name: str, path: Path) -> None:  # noqa: ANN001

@@ -33,12 +33,14 @@ from sims.config import Settings, load_settings
 from sims.errors import ConfigError
 from sims.errors import ModelRejected
 from sims.messages import ARMS, ArmKinematics, FcmModel, Header, KinematicsFrame, Side
+from sims.study.analysis import collision_context
 from sims.study.config import TASK_NAMES, StudyConfig
 from sims.study.operator import Operator, Participant, draw_participant
 from sims.study.tasks import CollisionMonitor, Task, build_task
 from sims.study.teleop import Teleop
 
 FIXED = "fixed"
+NEUTRAL = 1  # the label of the fixed estimator, always
 
 
 @dataclass(frozen=True)
@@ -90,6 +92,9 @@ class Trace:
     clutch: np.ndarray
     phase: list[str]
     collisions: list[tuple[float, str, str]]
+    labels: dict[str, np.ndarray] = field(default_factory=dict)  # per arm and sample: 0 fine .. 2 coarse, -1 none
+    goals: dict[str, list[tuple[str, str]]] = field(default_factory=dict)  # per arm and sample: (goal, its kind)
+    arm_msf: dict[str, np.ndarray] = field(default_factory=dict)  # per arm and sample: its own MSF (the max is applied)
 
 
 @dataclass
@@ -111,6 +116,7 @@ class Trial:
     msf_min: float
     msf_max: float
     submovements: int
+    collision_context: list[dict[str, Any]] = field(default_factory=list)  # each collision and the second before it
     trace: Trace | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -160,6 +166,11 @@ def run_trial(task: Task, participant: Participant, condition: Condition, config
         monitor = CollisionMonitor(task, config.teleop.tip_radius)
         ts, left, right, msfs, clutches, phases = [0.0], [teleop.tip("left")], [teleop.tip("right")], [msf], [False], \
             [operator.phase]
+        labels: dict[str, list[int]] = {a: [-1] for a in ARMS}  # the label that set the sample's MSF
+        last = {a: -1 for a in ARMS}
+        arm_msf: dict[str, list[float]] = {a: [msf] for a in ARMS}
+        own = {a: msf for a in ARMS}
+        goals: dict[str, list[tuple[str, str]]] = {a: [_goal_of(operator, a)] for a in ARMS}
         max_samples = int(config.study.max_trial_s / dt)
         k = 0
         while not operator.done and k < max_samples:
@@ -176,14 +187,24 @@ def run_trial(task: Task, participant: Participant, condition: Condition, config
             msfs.append(msf)
             clutches.append(clutch)
             phases.append(operator.phase)
+            for a in ARMS:
+                labels[a].append(last[a])
+                arm_msf[a].append(own[a])
+                goals[a].append(_goal_of(operator, a))
             if step is not None or extractors is not None:
                 frame = _frame(k, k * period_ns, hands, hand_vel, teleop, clutch, operator.phase)
                 if extractors is not None and features is not None:
                     features.extend(extractors[a].update(frame) for a in ARMS)
                 if step is not None:
-                    msf = step(frame)
+                    msf, now, arms_now = step(frame)
+                    last.update(now)
+                    own.update(arms_now)
+            if step is None:
+                last = {a: NEUTRAL for a in ARMS}  # what the fixed estimator says of every frame
         trace = Trace(np.asarray(ts), {"left": np.asarray(left), "right": np.asarray(right)}, np.asarray(msfs),
-                      np.asarray(clutches, dtype=bool), phases, monitor.events)
+                      np.asarray(clutches, dtype=bool), phases, monitor.events,
+                      {a: np.asarray(v, dtype=np.int8) for a, v in labels.items()}, goals,
+                      {a: np.asarray(v) for a, v in arm_msf.items()})
         jerks = [metrics.mean_squared_jerk(trace.t, trace.tips[a]) for a in ARMS]
         stats = metrics.msf_stats(trace.msf, trace.t)
         trial = Trial(
@@ -196,20 +217,29 @@ def run_trial(task: Task, participant: Participant, condition: Condition, config
             msj=None if any(j is None for j in jerks) else float(np.mean(jerks)),
             msf_mean=stats["mean"], msf_min=float(trace.msf.min()), msf_max=float(trace.msf.max()),
             submovements=operator.submovements,
+            collision_context=collision_context(trace),
             trace=trace if keep_trace else None,
         )
         return trial, trace
 
 
-def _stepper(settings: Settings, model: FcmModel | None, live: bool,
-             stack: ExitStack) -> tuple[Callable[[KinematicsFrame], float], float]:
-    """The pipeline of a trial whose MSF can move: a frame in, the MSF it led to out,
-    and the MSF before the first frame. Live services are closed with ``stack``."""
+def _goal_of(operator: Operator, arm: str) -> tuple[str, str]:
+    goal = operator.goals()[arm]
+    return ("", "") if goal is None else (goal.what, goal.kind)
+
+
+Step = Callable[[KinematicsFrame], tuple[float, dict[str, int], dict[str, float]]]
+
+
+def _stepper(settings: Settings, model: FcmModel | None, live: bool, stack: ExitStack) -> tuple[Step, float]:
+    """The pipeline of a trial whose MSF can move: a frame in, the MSF it led to, each
+    arm's label and each arm's own MSF out (live: the scale only), and the MSF before
+    the first frame. Live services are closed with ``stack``."""
     if live:
         from sims.study.live import LiveServices
 
         services = stack.enter_context(LiveServices(settings, model))
-        return services.step, services.msf
+        return (lambda frame: (services.step(frame), {}, {})), services.msf
     from services.intent_estimator.estimators import create
     from sims.offline import Pipeline
 
@@ -218,9 +248,9 @@ def _stepper(settings: Settings, model: FcmModel | None, live: bool,
         estimators = {a: e.with_model(model) or e for a, e in estimators.items()}
     pipeline = Pipeline(settings, estimators)
 
-    def step(frame: KinematicsFrame) -> float:
-        pipeline.step(frame)
-        return pipeline.arbiter.msf
+    def step(frame: KinematicsFrame) -> tuple[float, dict[str, int], dict[str, float]]:
+        rows = pipeline.step(frame)
+        return pipeline.arbiter.msf, {r.arm: r.label for r in rows}, {r.arm: r.msf_arm for r in rows}
 
     return step, pipeline.arbiter.msf
 
@@ -345,14 +375,23 @@ def parse_condition(text: str) -> tuple[str, Path]:
 
 def study_command(settings: Settings, out: Path, study_config: Path | None = None, *, participants: int | None = None,
                   repetitions: int | None = None, seed: int | None = None, tasks: list[str] | None = None,
-                  conditions: list[str] | None = None, plots: bool = True, live: bool = False) -> int:
-    """``sims study``: print the table, say where everything went."""
+                  conditions: list[str] | None = None, plots: bool = True, live: bool = False,
+                  sweep: list[str] | None = None) -> int:
+    """``sims study``: print the table, say where everything went; with ``sweep``, the
+    SIMS condition over that grid of settings instead (:mod:`sims.study.sweep`)."""
     import sys
 
     from sims.study.config import load_study_config
 
     config = load_study_config(study_config, participants=participants, repetitions=repetitions, seed=seed,
                                tasks=tasks)
+    if sweep:
+        if live or conditions:
+            raise ConfigError("--sweep runs the pure pipeline on the study's own conditions: "
+                              "not with --live or --condition")
+        from sims.study.sweep import sweep_command
+
+        return sweep_command(settings, config, out, sweep, plots)
     extra = dict(parse_condition(c) for c in conditions or [])
     result = study(settings, config, out, extra, plots=plots, live=live)
     print((out / "table.txt").read_text(), end="")

@@ -1,13 +1,10 @@
-"""The study's table: mean +- sd per task and condition, beside what was found of the
-paper's published values; as text (table.txt) and JSON (study.json).
+"""The study's table beside the paper's Table I, as text (table.txt) and JSON (study.json).
 
-Aggregation, as for a within-subject study: each participant's repetitions are averaged
-first, then mean and sample sd (n - 1) are taken over the participants.
-
-The paper's per-task values: NOT FOUND. What was found (by searching for the SIMS paper)
-is its abstract and a summary, which give the study design and one number for
-collisions, quoted in :data:`PAPER` and printed under the table; every cell of the
-paper's column says "not found" rather than a number we do not have.
+Aggregation as in Table I: mean and (population) sd over all trials of a task and
+condition. Table I (sims/data/paper_table1.json, typed in from the paper's source and
+checked against it cell by cell) is read, never computed: per task and metric the
+comparison gives both orderings of the three conditions and whether they agree, and
+SIMS / fixed for each fixed condition, simulated and published.
 """
 
 from __future__ import annotations
@@ -30,26 +27,97 @@ METRICS: tuple[tuple[str, str, str], ...] = (
 )
 TASK_TITLES = {"peg_transfer": "Peg transfer", "knot_tying": "Knot tying", "suturing": "Suturing (stitching)"}
 
-PAPER: dict[str, Any] = {
-    "citation": "J. Yoon, S. Park, H. Park, C. Kim, M. C. Yip, M. Hwang, \"SIMS: Surgeon-Intention-driven "
-                "Motion Scaling for Efficient and Precise Teleoperation\", arXiv:2503.01216 (2025)",
-    "found_at": "https://www.sciencestack.ai/paper/2503.01216 (title, authors, abstract and a summary; "
-                "the results section and its table were not in the text found)",
-    "table_values": None,
-    "table_values_note": "not found: the per-task, per-condition means and sds of the paper's table were not "
-                         "available to us, so none are shown; nothing here is a guess at them",
-    "claims": [
-        "user study with n = 10 participants, three surgical training tasks, on the da Vinci Research Kit",
-        "SIMS significantly reduced collisions (\"mean reduction of 83%\"; the baseline condition of that "
-        "figure is not stated in the text found)",
-        "SIMS lowered mental and physical workload (subjective; not simulated here)",
-        "SIMS \"maintained task completion\" time; the summary says \"comparable efficiency to larger fixed "
-        "scaling\"",
-    ],
-}
+PAPER_FILE = Path(__file__).parents[1] / "data" / "paper_table1.json"
+PAPER_CITATION = ("J. Yoon, S. Park, H. Park, C. Kim, M. C. Yip, M. Hwang, \"SIMS: Surgeon-Intention-driven "
+                  "Motion Scaling for Efficient and Precise Teleoperation\", arXiv:2503.01216 (2025), Table I")
+# the study's names -> Table I's (table1.json)
+PAPER_TASKS = {"peg_transfer": "peg_transfer", "knot_tying": "knot_tying", "suturing": "stitching"}
+PAPER_METRICS = {"collisions": "collisions", "clutches": "clutch", "time_s": "time_s", "path_length_m": "path_m",
+                 "msj": "smoothness"}
+PAPER_UNITS_NOTE = ("motion smoothness: the paper's column is headed m^2/s^5, its formula (1/T) integral |jerk|^2 "
+                    "dt is in m^2/s^6, ours; its magnitude also depends on the jerk's filtering, which the paper "
+                    "does not give: compare its ordering and ratios, not its values")
 
 SIMULATION_NOTE = ("SIMULATION: a virtual user study with simulated participants (docs/study.md); "
-                   "not the paper's data and not tuned to reproduce it")
+                   "not the paper's data")
+
+
+def load_paper(path: Path = PAPER_FILE) -> dict[str, Any]:
+    """Table I as data (typed in from the paper's source, checked against it cell by cell)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read the paper's table {path}: {exc}") from None
+
+
+def paper_row(condition, small: float, large: float) -> str | None:  # noqa: ANN001
+    """Which of Table I's conditions a study condition is: the two fixed MSFs and SIMS
+    with the paper's estimator; None for any other (no published row)."""
+    fixed = condition.fixed_msf
+    if fixed is not None:
+        return "small_msf" if fixed == small else "large_msf" if fixed == large else None
+    return "sims" if condition.name == "SIMS" else None
+
+
+def ordering(means: dict[str, float | None]) -> tuple[tuple[str, ...], ...] | None:
+    """Conditions from lowest to highest mean, equal means grouped: ``{a: 1, b: 0, c: 1}``
+    -> ``(("b",), ("a", "c"))``. None if a mean is missing."""
+    if any(v is None for v in means.values()):
+        return None
+    groups: list[list[str]] = []
+    for name, value in sorted(means.items(), key=lambda kv: kv[1]):
+        if groups and means[groups[-1][0]] == value:
+            groups[-1].append(name)
+        else:
+            groups.append([name])
+    return tuple(tuple(g) for g in groups)
+
+
+def ordering_agrees(sim: dict[str, float | None], paper: dict[str, float | None]) -> bool | None:
+    """Every pair of conditions the paper orders strictly (a < b) is ordered the same way
+    in the simulation (strictly); a pair the paper reports equal may come out either way.
+    None when a mean is missing."""
+    if any(v is None for v in (*sim.values(), *paper.values())):
+        return None
+    names = list(paper)
+    for a in names:
+        for b in names:
+            if paper[a] < paper[b] and not sim[a] < sim[b]:
+                return False
+    return True
+
+
+def ratio(a: float | None, b: float | None) -> float | None:
+    """a / b; None when either is missing or b is 0."""
+    return None if a is None or b is None or b == 0 else a / b
+
+
+def compare(table: dict, paper: dict[str, Any], rows: dict[str, str]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per task and metric: the simulated and published mean and sd per condition, both
+    orderings and whether they agree, and SIMS / fixed for each fixed condition,
+    simulated and published. ``rows``: study condition -> Table I condition (the three
+    that have one)."""
+    inverse = {v: k for k, v in rows.items()}
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for task, cells in table.items():
+        published = paper["rows"].get(PAPER_TASKS[task])
+        if published is None or len(inverse) < 3:
+            continue
+        out[task] = {}
+        for key in PAPER_METRICS:
+            sim = {name: cells[name][key]["mean"] for name in rows}
+            pub = {name: published[row][PAPER_METRICS[key]][0] for name, row in rows.items()}
+            sims = inverse["sims"]
+            out[task][key] = {
+                "simulated": {name: cells[name][key] for name in rows},
+                "paper": {name: {"mean": published[row][PAPER_METRICS[key]][0],
+                                 "sd": published[row][PAPER_METRICS[key]][1]} for name, row in rows.items()},
+                "ordering": {"simulated": ordering(sim), "paper": ordering(pub), "agrees": ordering_agrees(sim, pub)},
+                "sims_over_fixed": {inverse[f]: {"simulated": ratio(sim[sims], sim[inverse[f]]),
+                                                 "paper": ratio(pub[sims], pub[inverse[f]])}
+                                    for f in ("small_msf", "large_msf")},
+            }
+    return out
 
 
 def _stat(values: list[float]) -> dict[str, float | int | None]:
@@ -57,92 +125,111 @@ def _stat(values: list[float]) -> dict[str, float | int | None]:
     if not v:
         return {"mean": None, "sd": None, "n": 0}
     a = np.asarray(v, dtype=float)
-    return {"mean": float(a.mean()), "sd": float(a.std(ddof=1)) if len(a) > 1 else 0.0, "n": len(a)}
+    return {"mean": float(a.mean()), "sd": float(a.std()), "n": len(a)}
 
 
 def aggregate(result) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:  # noqa: ANN001
-    """{task: {condition: {metric: {mean, sd, n}}}}, sd over participants' means."""
+    """{task: {condition: {metric: {mean, sd, n}}}} over all trials, as the paper's Table I
+    ("mean ± standard deviation over all trials"; its sds are the population's: 0.42 ±
+    0.49 and 0.25 ± 0.43 are 17 and 10 single collisions in 40 trials)."""
     out: dict[str, dict[str, dict[str, dict[str, Any]]]] = {}
     for task in result.config.study.tasks:
         out[task] = {}
         for cond in result.conditions:
-            cell: dict[str, dict[str, Any]] = {}
-            for key, _, _ in (*METRICS, ("msf_mean", "", "")):
-                means = []
-                for person in result.participants:
-                    vals = [getattr(t, key) for t in result.trials
-                            if t.task == task and t.condition == cond.name and t.participant == person.index]
-                    vals = [v for v in vals if v is not None]
-                    if vals:
-                        means.append(float(np.mean(vals)))
-                cell[key] = _stat(means)
-            done = [t.completed for t in result.trials if t.task == task and t.condition == cond.name]
-            cell["completed"] = {"trials": len(done), "completed": int(sum(done))}
+            trials = [t for t in result.trials if t.task == task and t.condition == cond.name]
+            cell: dict[str, dict[str, Any]] = {key: _stat([getattr(t, key) for t in trials])
+                                               for key, _, _ in (*METRICS, ("msf_mean", "", ""))}
+            cell["completed"] = {"trials": len(trials), "completed": sum(t.completed for t in trials)}
             out[task][cond.name] = cell
     return out
 
 
-def collision_change(result, table: dict) -> dict[str, dict[str, dict[str, float | None]]]:  # noqa: ANN001
-    """Per task, each MSF-moving condition's mean collisions relative to each fixed one, in %."""
-    fixed = [c.name for c in result.conditions if c.fixed_msf is not None]
-    moving = [c.name for c in result.conditions if c.fixed_msf is None]
-    out: dict[str, dict[str, dict[str, float | None]]] = {}
-    for task, cells in table.items():
-        out[task] = {}
-        for m in moving:
-            out[task][m] = {}
-            for f in fixed:
-                a, b = cells[m]["collisions"]["mean"], cells[f]["collisions"]["mean"]
-                out[task][m][f] = None if a is None or not b else 100.0 * (a - b) / b
-    return out
+def paper_rows(result) -> dict[str, str]:  # noqa: ANN001
+    """Study condition -> Table I condition, for the conditions that have one."""
+    s = result.config.study
+    rows = {c.name: paper_row(c, s.fixed_small_msf, s.fixed_large_msf) for c in result.conditions}
+    return {name: row for name, row in rows.items() if row is not None}
 
 
-def _fmt(stat: dict[str, Any], unit: str) -> str:
-    if stat["mean"] is None:
+def _fmt(stat: dict[str, Any] | None, unit: str) -> str:
+    if stat is None or stat["mean"] is None:
         return "-"
     mean, sd = stat["mean"], stat["sd"]
-    if unit == "count":
-        return f"{mean:.2f} ± {sd:.2f}"
+    if unit == "s":
+        return f"{mean:.1f} ± {sd:.1f}"
     if unit == "m^2/s^6":
         return f"{mean:.3g} ± {sd:.2g}"
     return f"{mean:.2f} ± {sd:.2f}"
 
 
-def format_table(result, table: dict) -> str:  # noqa: ANN001
+def _order_text(order: tuple[tuple[str, ...], ...] | None, short: dict[str, str]) -> str:
+    if order is None:
+        return "-"
+    return " < ".join(" = ".join(short[n] for n in group) for group in order)
+
+
+def _ratio_text(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
+
+
+def format_table(result, table: dict, comparison: dict | None = None, held_out: dict | None = None) -> str:  # noqa: ANN001
+    """The simulation beside the paper: per task, a row per metric with each condition's
+    simulated and published mean ± sd, both orderings (lowest first) and whether they
+    agree, and SIMS / fixed, simulated and published."""
     s = result.config.study
     names = [c.name for c in result.conditions]
-    width = max(18, *(len(n) + 2 for n in names))
+    comparison = comparison or {}
+    rows = paper_rows(result)
+    short = {n: n.removeprefix("fixed ") for n in names}
     lines = [SIMULATION_NOTE,
              f"{s.participants} simulated participants x {s.repetitions} repetitions x {len(s.tasks)} tasks x "
-             f"{len(names)} conditions = {len(result.trials)} trials, seed {s.seed}, "
-             f"{result.runtime_s:.1f} s; mean ± sd over participants", ""]
+             f"{len(names)} conditions = {len(result.trials)} trials, seed {s.seed}, {result.runtime_s:.1f} s; "
+             f"mean ± sd over all trials (as Table I); paper: {PAPER_CITATION}, n = 10 x 4", ""]
+    cw = 13
     for task in s.tasks:
-        lines.append(TASK_TITLES[task])
-        lines.append("  " + f"{'':30}" + "".join(f"{n:>{width}}" for n in names) + f"{'paper':>14}")
+        role = (held_out or {}).get(task)
+        lines.append(TASK_TITLES[task] + (f"  [{role}]" if role else ""))
+        head = f"  {'':30}" + "".join(f"{n:^{2 * cw}}" for n in names)
+        sub = f"  {'':30}" + "".join(f"{'sim':>{cw}}{'paper' if n in rows else '':>{cw}}" for n in names)
+        cmp_task = comparison.get(task)
+        if cmp_task:
+            small, large = [n for n, r in rows.items() if r == "small_msf"][0], \
+                [n for n, r in rows.items() if r == "large_msf"][0]
+            sims = [n for n, r in rows.items() if r == "sims"][0]
+            head += f"  {'ordering, lowest first':^44}  {f'{sims}/{short[small]}':^13}  {f'{sims}/{short[large]}':^13}"
+            sub += f"  {'sim':<20}{'paper':<20}{'agree':<4}  {'sim':>6} {'paper':>6}  {'sim':>6} {'paper':>6}"
+        lines += [head, sub]
         for key, label, unit in METRICS:
             shown = f"{label} ({unit})" if unit != "count" else label
-            row = "".join(f"{_fmt(table[task][n][key], unit):>{width}}" for n in names)
-            lines.append(f"  {shown:30}{row}{'not found':>14}")
-        row = "".join(f"{_fmt(table[task][n]['msf_mean'], 'msf'):>{width}}" for n in names)
-        lines.append(f"  {'mean MSF':30}{row}{'':>14}")
+            row = f"  {shown:30}"
+            for n in names:
+                pub = cmp_task[key]["paper"].get(n) if cmp_task else None
+                row += f"{_fmt(table[task][n][key], unit):>{cw}}{_fmt(pub, unit) if pub else '':>{cw}}"
+            if cmp_task:
+                c = cmp_task[key]
+                agree = {True: "yes", False: "NO", None: "-"}[c["ordering"]["agrees"]]
+                r = c["sims_over_fixed"]
+                row += (f"  {_order_text(c['ordering']['simulated'], short):<20}"
+                        f"{_order_text(c['ordering']['paper'], short):<20}{agree:<4}"
+                        f"  {_ratio_text(r[small]['simulated']):>6} {_ratio_text(r[small]['paper']):>6}"
+                        f"  {_ratio_text(r[large]['simulated']):>6} {_ratio_text(r[large]['paper']):>6}")
+            lines.append(row)
+        row = "".join(f"{_fmt(table[task][n]['msf_mean'], 'msf'):>{cw}}{'':>{cw}}" for n in names)
+        lines.append(f"  {'mean MSF':30}{row}")
         incomplete = [f"{n}: {c['trials'] - c['completed']}" for n in names
                       if (c := table[task][n]["completed"])["completed"] < c["trials"]]
         if incomplete:
             lines.append(f"  incomplete trials: {', '.join(incomplete)}")
         lines.append("")
-    change = collision_change(result, table)
-    if any(change[t] for t in change):
-        lines.append("Collisions relative to the fixed conditions (simulation):")
-        for task, per in change.items():
-            for m, vs in per.items():
-                parts = [f"vs {f}: {'n/a' if v is None else f'{v:+.0f}%'}" for f, v in vs.items()]
-                lines.append(f"  {TASK_TITLES[task]:22} {m}: " + ", ".join(parts))
-        lines.append("")
-    lines.append("The paper (for reference; its table's values were not found, so none are shown):")
-    lines.append(f"  {PAPER['citation']}")
-    lines.append(f"  found: {PAPER['found_at']}")
-    for claim in PAPER["claims"]:
-        lines.append(f"  - {claim}")
+    if comparison:
+        agree = [c["ordering"]["agrees"] for per in comparison.values() for c in per.values()]
+        lines.append(f"Orderings that agree with the paper's: {sum(a is True for a in agree)} of {len(agree)} "
+                     "(a pair the paper reports equal may come out either way)")
+        for role in sorted(set((held_out or {}).values())):
+            tasks = [t for t, r in (held_out or {}).items() if r == role and t in comparison]
+            agree = [c["ordering"]["agrees"] for t in tasks for c in comparison[t].values()]
+            lines.append(f"  {role} ({', '.join(tasks)}): {sum(a is True for a in agree)} of {len(agree)}")
+        lines.append(f"Note, {PAPER_UNITS_NOTE}.")
     rejected = [c for c in result.calibrations if c.rejected]
     if rejected:
         lines.append("")
@@ -151,16 +238,23 @@ def format_table(result, table: dict) -> str:  # noqa: ANN001
     return "\n".join(lines) + "\n"
 
 
-def to_json(result, table: dict) -> dict[str, Any]:  # noqa: ANN001
+def to_json(result, table: dict, comparison: dict, paper: dict, held_out: dict) -> dict[str, Any]:  # noqa: ANN001
+    from sims.study.analysis import summarise
+
     return {
         "simulation": True,
         "note": SIMULATION_NOTE,
         "runtime_s": result.runtime_s,
         "pipeline": "live services over Zenoh" if result.live else "pure classes",
-        "metrics": {key: {"label": label, "unit": unit} for key, label, unit in METRICS},
+        "metrics": {key: {"label": label, "unit": unit, "paper": PAPER_METRICS[key]} for key, label, unit in METRICS},
+        "aggregation": "mean and population sd over all trials of a task and condition (as the paper's Table I)",
         "table": table,
-        "collision_change_pct": collision_change(result, table),
-        "paper": PAPER,
+        "paper": {"citation": PAPER_CITATION, "table": paper, "condition_rows": paper_rows(result),
+                  "task_rows": PAPER_TASKS, "units_note": PAPER_UNITS_NOTE},
+        "comparison": comparison,
+        "calibration_role": held_out,
+        "collisions": {task: {c.name: summarise(result.trials, task, c.name) for c in result.conditions}
+                       for task in result.config.study.tasks},
         "conditions": [
             {"name": c.name, "fixed_msf": c.fixed_msf,
              "settings": c.settings.model_dump(mode="json", include={
@@ -175,13 +269,23 @@ def to_json(result, table: dict) -> dict[str, Any]:  # noqa: ANN001
     }
 
 
+def roles(result) -> dict[str, str]:  # noqa: ANN001
+    """Each task's role in the calibration: the task the operator model was fitted on,
+    the others held out (study.toml's [calibration])."""
+    fitted = result.config.calibration.task
+    return {t: "calibration task" if t == fitted else "held out" for t in result.config.study.tasks}
+
+
 def write(result, out: Path) -> dict[str, Path]:  # noqa: ANN001
     table = aggregate(result)
+    paper = load_paper()
+    comparison = compare(table, paper, paper_rows(result))
+    held_out = roles(result)
     try:
         out.mkdir(parents=True, exist_ok=True)
         paths = {"json": out / "study.json", "table": out / "table.txt"}
-        paths["json"].write_text(json.dumps(to_json(result, table), indent=2) + "\n")
-        paths["table"].write_text(format_table(result, table))
+        paths["json"].write_text(json.dumps(to_json(result, table, comparison, paper, held_out), indent=2) + "\n")
+        paths["table"].write_text(format_table(result, table, comparison, held_out))
     except OSError as exc:
         raise InputError(f"cannot write the study to {out}: {exc.strerror or exc}") from None
     return paths
