@@ -23,6 +23,7 @@ import zenoh
 from sims import keys
 from sims.codec import decode
 from sims.messages import Scale
+from sims.topology import NAMES
 from tests.conftest import REPO, free_port, run_cli
 
 pytestmark = [
@@ -31,7 +32,7 @@ pytestmark = [
 ]
 
 SECURE = REPO / "deploy" / "secure"
-SERVICES = ["bridge", "feature-extractor", "intent-estimator", "msf-arbiter", "trainer"]
+SERVICES = sorted(NAMES)  # the declared topology's: a new service needs its identity and rules here
 # every identity of the lab CA: the services, the operator's tools, the robot side, and one
 # the router does not know
 IDS = [*SERVICES, "monitor", "dvrk-console", "intruder"]
