@@ -63,9 +63,8 @@ class Pipeline:
             if estimate is None:
                 continue
             scores, label, confidence = estimate
-            refused = self.arbiter.rejected
             self.arbiter.update(arm, h.seq, h.stamp_ns, label, confidence, h.stamp_ns, h.source)
-            if self.arbiter.rejected != refused:
+            if self.arbiter.refused:
                 continue  # live, a refused intent gives no scale either
             partial.append((arm, f1, f2, f3, scores, label, confidence))
         msf = self.arbiter.msf

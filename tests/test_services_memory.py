@@ -28,8 +28,13 @@ NS = "mem"
 I3 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 
 
+# every sample handled at once, on the putting thread, however loaded the test machine
+# (with the live budget of 1 ms a slow step would send the next samples to the queue)
+INLINE = 1e6
+
+
 def settings(**over):  # noqa: ANN201
-    return load_settings(namespace=NS, **over)
+    return load_settings(namespace=NS, **{"inline_budget_us": INLINE, **over})
 
 
 class Wired:
@@ -117,7 +122,7 @@ def test_a_slow_handler_sends_its_next_samples_to_the_queue_in_order() -> None:
             if f.header.seq == 0:
                 time.sleep(0.003)  # over the 1 ms inline budget: the next ones queue
 
-    w = Wired(Slow())
+    w = Wired(Slow(), inline_budget_us=1000.0)
     for seq in range(4):
         w.put(keys.features(NS, "left"), features(seq))
     assert seen == [0] and w.node.queued == 3
@@ -298,3 +303,36 @@ def test_arbiters_fail_safe_timer_runs_on_the_node_and_sleeps_while_intents_are_
     failsafe = [s for s in w.sent(keys.msf(NS), Scale) if s.failsafe]
     assert failsafe and failsafe[-1].msf < 0.4 and time.monotonic() - t0 < 2.0
     w.close()
+
+
+# ------------------------------------------------------------------ the pipeline, composed in memory
+
+def test_the_pipelines_services_in_memory_give_the_offline_trace() -> None:
+    """Every service of the declared pipeline on one in-memory bus, each message encoded
+    and decoded as on the wire: the same MSF per frame as the offline loop (the
+    real-process version, over Zenoh, is test_live.py's replay test)."""
+    from sims.offline import Pipeline, closed_loop_sim
+    from sims.topology import instances
+
+    s = settings(seed=3)
+    frames = list(closed_loop_sim(s, 6.0))
+    expected: dict[int, float] = {}
+    offline = Pipeline(s)
+    for f in frames:
+        for row in offline.step(f):
+            expected[row.seq] = row.msf
+
+    bus = MemoryBus()
+    classes = {"feature-extractor": ExtractorService, "intent-estimator": EstimatorService,
+               "msf-arbiter": ArbiterService}
+    wired = [Wired(classes[i.spec.name](s, **i.kwargs), bus) for i in reversed(instances(s, source="none"))]
+    assert len(wired) == 5
+    for f in frames:
+        bus.put(keys.kinematics(NS), encode(f))
+    live = {sc.header.seq: sc.msf for sc in (decode(p, Scale) for p in bus.sent_on(keys.msf(NS)))}
+    assert set(live) == set(expected) and len(live) > 300
+    assert all(live[q] == expected[q] for q in expected)
+    assert max(expected.values()) > min(expected.values())  # the trace moves: not a constant compared
+    for w in wired:
+        assert not w.service.dropped, (w.service.name, w.service.dropped)
+        w.close()
