@@ -21,8 +21,10 @@ from sims.config import load_settings
 from sims.estimators import IntentEstimator
 from sims.messages import ArmKinematics, Features, Header, Intent, KinematicsFrame, ModelUpdate, Scale, Side
 from sims.model import load_model
+from sims.offline import Pipeline, closed_loop_sim
 from sims.runtime import Node
 from sims.service import Service, attach, node_for
+from sims.topology import instances
 
 NS = "mem"
 I3 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
@@ -311,9 +313,6 @@ def test_the_pipelines_services_in_memory_give_the_offline_trace() -> None:
     """Every service of the declared pipeline on one in-memory bus, each message encoded
     and decoded as on the wire: the same MSF per frame as the offline loop (the
     real-process version, over Zenoh, is test_live.py's replay test)."""
-    from sims.offline import Pipeline, closed_loop_sim
-    from sims.topology import instances
-
     s = settings(seed=3)
     frames = list(closed_loop_sim(s, 6.0))
     expected: dict[int, float] = {}

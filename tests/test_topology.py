@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 from pathlib import Path
 
 from bridge_dvrk.service import SOURCES as BRIDGE_SOURCES
@@ -51,8 +52,6 @@ def test_the_bridges_sources_and_the_secure_identities_are_the_tables() -> None:
 def test_no_service_imports_another_and_nothing_imports_a_services_adapter() -> None:
     """Services depend on the core (sims/), never on each other; the tools on top use the
     services' pure cores, never their adapters (service.py)."""
-    import ast
-
     repo = Path(__file__).resolve().parent.parent
 
     def imports(path: Path) -> set[str]:
