@@ -5,7 +5,7 @@
 - ``trajectories_{task}.png``: the example participant's first repetition in every
   condition: both jaws' 3-D paths coloured by the applied MSF with the task's pegs and
   the collisions marked (as the paper's trajectory figure), and below, the MSF over time
-  with the ground-truth phase shaded.
+  with the ground-truth phase shaded and a red tick at the top at each collision.
 """
 
 from __future__ import annotations
@@ -126,7 +126,8 @@ def trajectory_figure(result, task_name: str, path: Path) -> None:  # noqa: ANN0
             for a in arms:
                 p = tr.tips[a][min(k, len(tr.t) - 1)]
                 ax.scatter([p[0] * 1e3], [p[1] * 1e3], [p[2] * 1e3], marker="x", color="red", s=40)
-        ax.set_title(f"{cond.name}: {len(tr.collisions)} collisions, {tr.t[-1]:.1f} s", fontsize=9)
+        n = len(tr.collisions)
+        ax.set_title(f"{cond.name}: {n} collision{'' if n == 1 else 's'}, {tr.t[-1]:.1f} s", fontsize=9)
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
         ax.set_zlabel("z (mm)")
@@ -139,6 +140,8 @@ def trajectory_figure(result, task_name: str, path: Path) -> None:  # noqa: ANN0
                 ax2.axvspan(tr.t[start], end_t, color=PHASE_COLOURS.get(phases[start], "white"), alpha=0.35, lw=0)
                 start = k
         ax2.plot(tr.t, tr.msf, color="black", lw=1)
+        for t, _arm, _what in tr.collisions:  # when: a red tick per collision, at the top
+            ax2.plot([t, t], [hi + 0.005, hi + 0.02], color="red", lw=1.5)
         ax2.set_ylim(lo - 0.02, hi + 0.02)
         ax2.set_xlabel("t (s)")
         ax2.set_ylabel("applied MSF")
@@ -146,7 +149,9 @@ def trajectory_figure(result, task_name: str, path: Path) -> None:  # noqa: ANN0
     if sc is not None:
         fig.colorbar(sc, cax=fig.add_axes((0.92, 0.55, 0.012, 0.33)), label="applied MSF")
     handles = [plt.Rectangle((0, 0), 1, 1, color=c, alpha=0.35) for c in PHASE_COLOURS.values()]
-    fig.legend(handles, list(PHASE_COLOURS), loc="lower center", ncol=4, fontsize=8)
+    handles.append(plt.Line2D([0], [0], color="red", lw=1.5))
+    fig.legend(handles, [f"{p} (ground truth)" for p in PHASE_COLOURS] + ["collision"], loc="lower center", ncol=5,
+               fontsize=8)
     fig.suptitle(f"{TASK_TITLES[task_name]}, participant {result.config.study.example_participant}, repetition 1 "
                  f"(rate {settings.rate_hz:g} Hz). {SIMULATION_NOTE}", fontsize=9)
     fig.savefig(path, dpi=100)
