@@ -28,6 +28,7 @@ import queue
 import re
 import signal
 import socket
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -54,6 +55,12 @@ Handler = Callable[[Any, int], BaseModel | None]  # (message, rx_ns) -> what to 
 # 1 kHz, p99 3.5 to 19 ms with one against 9.5 to 50 ms with two). A ZENOH_RUNTIME given
 # in the environment wins.
 ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+# A thread that wants the interpreter lock waits up to the switch interval (5 ms by default)
+# for the one holding it; a service has Zenoh's thread, a worker and timers. At 0.5 ms,
+# measured side by side (python -m sims.bench.levers switch): the pipeline's p99 at 1 kHz
+# 22.8 -> 15.6 ms as processes and 146 -> 26 ms in one process (medians of 3 interleaved
+# runs, a loaded machine), about the same CPU.
+SWITCH_INTERVAL_S = 0.0005
 RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}
 TX_QUEUE_BATCHES = 16
 WAIT_BEFORE_DROP_US = 20_000
@@ -478,6 +485,7 @@ class Node:
             # (not on a bus given in memory: that is a test, and the process goes on)
             if not self._bus_given and (self.composition is None or self.composition.freeze):
                 gc.freeze()
+                sys.setswitchinterval(SWITCH_INTERVAL_S)
             now = time.monotonic()
             self._due = [now + p for p, _ in self._timers] + [now]
             self._timers.append((self.settings.stats_period_s, self._publish_stats))
