@@ -121,15 +121,18 @@ def switch_lever(runs: int = 3) -> dict:
     result = {}
     with tempfile.TemporaryDirectory() as d:
         # every process the bench starts sets its switch interval from the environment
+        # (and keeps it: the runtime's own setting, sims.runtime.SWITCH_INTERVAL_S, is the
+        # lever being measured)
         (Path(d) / "sitecustomize.py").write_text(
             "import os, sys\nif os.environ.get('SIMS_BENCH_SWITCH'):\n"
-            "    sys.setswitchinterval(float(os.environ['SIMS_BENCH_SWITCH']))\n")
+            "    sys.setswitchinterval(float(os.environ['SIMS_BENCH_SWITCH']))\n"
+            "    sys.setswitchinterval = lambda _interval: None\n")
         os.environ["PYTHONPATH"] = os.pathsep.join([d, *filter(None, [os.environ.get("PYTHONPATH")])])
         for mode in ("processes", "in_process"):
             for rate, seconds in ((100.0, 5.0), (1000.0, 4.0)):
                 got: dict[str, list] = {"5 ms": [], "0.5 ms": []}
                 for _ in range(runs):
-                    for name, value in (("5 ms", ""), ("0.5 ms", "0.0005")):
+                    for name, value in (("5 ms", "0.005"), ("0.5 ms", "0.0005")):
                         os.environ["SIMS_BENCH_SWITCH"] = value
                         r = live.pipeline(mode, rate, seconds, free_port())
                         got[name].append((_pct(r.latency_us, 0.5), _pct(r.latency_us, 0.99), r.sent - r.received,
