@@ -13,7 +13,8 @@ import pytest
 from sims.cli import main
 from sims.config import load_settings
 from sims.errors import ConfigError
-from sims.study import runner
+from sims.study import analysis, runner, sweep
+from sims.study import table as study_table
 from sims.study.config import load_study_config
 from sims.study.operator import Operator, _Hand
 from sims.study.tasks import Corridor, CollisionMonitor, Cylinder, Goal, Step, Task, build_task
@@ -203,7 +204,7 @@ def test_cli_runs_a_tiny_study_headless(tmp_path: Path, capsys) -> None:
     assert len(data["trials"]) == 2 * 3 * 4
     assert all(t["completed"] for t in data["trials"])
     assert set(data["table"]) == set(TASKS)
-    for png in ("metrics.png", "trajectories_peg_transfer.png", "trajectories_knot_tying.png",
+    for png in ("metrics.png", "collisions.png", "trajectories_peg_transfer.png", "trajectories_knot_tying.png",
                 "trajectories_suturing.png"):
         assert (out / png).stat().st_size > 10_000
 
@@ -292,9 +293,6 @@ def test_cli_live_study_writes_what_it_ran_on(tmp_path: Path, capsys) -> None:
 
 # -- the paper beside the simulation: the comparison's arithmetic --------------------------------
 
-from sims.study import analysis, sweep  # noqa: E402
-from sims.study import table as study_table  # noqa: E402
-
 
 def test_ordering_groups_equal_means_and_agreement_allows_the_papers_ties() -> None:
     assert study_table.ordering({"a": 1.0, "b": 0.0, "c": 1.0}) == (("b",), ("a", "c"))
@@ -377,6 +375,9 @@ def test_collision_context_reads_the_second_before_each_event() -> None:
     assert e["arms"]["left"]["goal"] == "place ring 2 on peg R1" and "right" not in e["arms"]
     assert e["arms"]["left"]["goal_elapsed_s"] == pytest.approx(1.25)  # the goal began at t = 0.5 (msf 0.2)
     assert e["arms"]["left"]["msf_at_goal_start"] == 0.2
+    # 2 s before at 0.1 s steps, clamped to the trace's start: t = 0 .. 1.75 on the samples at or after each
+    assert len(e["msf_before"]) == 21 and e["msf_before"][:3] == [0.2, 0.2, 0.2] and e["msf_before"][-1] == 0.4
+    assert e["labels_before"][-1] == 1 and e["labels_before"][-4] == 2  # at 1.75: neutral; at 1.45 -> 1.5: coarse
     trial = runner.Trial(0, "peg_transfer", "SIMS", 0, 0, True, 1, 1, 0, 0, 1.0, 1.0, None, 0.3, 0.2, 0.4, 1,
                          collision_context=[e])
     s = analysis.summarise([trial], "peg_transfer", "SIMS")

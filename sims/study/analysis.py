@@ -21,6 +21,7 @@ if TYPE_CHECKING:
 
 LABELS = ("fine", "neutral", "coarse")
 WINDOW_S = 1.0
+BEFORE = tuple(round(-2.0 + 0.1 * i, 1) for i in range(21))  # s relative to the event: the aligned series
 
 
 def collision_context(trace: Trace, window_s: float = WINDOW_S) -> list[dict[str, Any]]:
@@ -30,7 +31,9 @@ def collision_context(trace: Trace, window_s: float = WINDOW_S) -> list[dict[str
     its own MSF at the event (the applied one is the larger of the two arms'), how long
     it had been on that goal and the applied MSF when it started it; the
     applied MSF at the event, its mean, min and max over the window and its change
-    across it (``msf_rise``: at the event minus at the window's start)."""
+    across it (``msf_rise``: at the event minus at the window's start); the applied MSF
+    and the (first) involved arm's label at the times :data:`BEFORE` relative to the
+    event (``msf_before``, ``labels_before``: what the collision figure aligns)."""
     out = []
     for t, arm, what in trace.collisions:
         k = min(int(np.searchsorted(trace.t, t)), len(trace.t) - 1)
@@ -53,8 +56,13 @@ def collision_context(trace: Trace, window_s: float = WINDOW_S) -> list[dict[str
                     start -= 1
             per_arm[a] = {"goal": goal, "goal_kind": kind, "labels": shares, "own_msf": own,
                           "goal_elapsed_s": float(t - trace.t[start]), "msf_at_goal_start": float(trace.msf[start])}
+        at = np.clip(t + np.asarray(BEFORE), trace.t[0], trace.t[-1])
+        idx = np.clip(np.searchsorted(trace.t, at), 0, len(trace.t) - 1)
+        first = arms[0]
         out.append({
             "t": float(t), "arm": arm, "object": what, "arms": per_arm,
+            "msf_before": [round(float(x), 4) for x in trace.msf[idx]],
+            "labels_before": [int(x) for x in trace.labels[first][idx]] if first in trace.labels else None,
             "msf": float(trace.msf[k]), "msf_mean": float(msf.mean()), "msf_min": float(msf.min()),
             "msf_max": float(msf.max()), "msf_rise": float(trace.msf[k] - msf[0]),
         })

@@ -2,6 +2,8 @@
 
 - ``metrics.png``: each metric per task and condition, simulated beside the paper's
   Table I, with the orderings' agreement and SIMS / fixed in each panel's title;
+- ``collisions.png``: per task, the applied MSF and the colliding arm's coarse labels in
+  the 2 s before each collision, aligned on it, and the collisions by object and goal;
 - ``trajectories_{task}.png``: the example participant's first repetition in every
   condition: both jaws' 3-D paths coloured by the applied MSF with the task's pegs and
   the collisions marked (as the paper's trajectory figure), and below, the MSF over time
@@ -158,12 +160,78 @@ def trajectory_figure(result, task_name: str, path: Path) -> None:  # noqa: ANN0
     plt.close(fig)
 
 
+def collisions_figure(result, path: Path) -> None:  # noqa: ANN001
+    """A row per task: the applied MSF in the 2 s before each collision, aligned on it
+    (thin: each event, up to 60; thick: the mean), per condition; the share of the
+    colliding arm's labels that were coarse over the same 2 s (conditions whose MSF
+    moves); and the collisions by object and goal per condition. From each trial's collision context (sims/study/analysis.py)."""
+    from sims.study.analysis import BEFORE, _generic
+
+    plt = _pyplot()
+    tasks = list(result.config.study.tasks)
+    names = [c.name for c in result.conditions]
+    fig, axes = plt.subplots(len(tasks), 3, figsize=(15, 3.4 * len(tasks)), squeeze=False,
+                             gridspec_kw={"width_ratios": (1, 1, 1.4)})
+    x = np.asarray(BEFORE)
+    for (ax_msf, ax_lab, ax_kind), task in zip(axes, tasks):
+        kinds: dict[str, dict[str, int]] = {}
+        for j, name in enumerate(names):
+            colour = CONDITION_COLOURS[j % len(CONDITION_COLOURS)]
+            events = [e for t in result.trials if t.task == task and t.condition == name for e in t.collision_context]
+            if events:
+                series = np.asarray([e["msf_before"] for e in events])
+                for row in series[:60]:
+                    ax_msf.plot(x, row, color=colour, lw=0.4, alpha=0.25)
+                ax_msf.plot(x, series.mean(0), color=colour, lw=2.2, label=f"{name} ({len(events)})")
+                labels = [e["labels_before"] for e in events if e["labels_before"] is not None]
+                if labels and result.conditions[j].fixed_msf is None:  # a fixed MSF's estimator says neutral
+                    ax_lab.plot(x, (np.asarray(labels) == 2).mean(0), color=colour, lw=2, label=name)
+            for e in events:
+                for ctx in e["arms"].values():
+                    key = f"{e['object'].split(' L')[0].split(' R')[0]}: {_generic(ctx['goal']) or '-'}"
+                    kinds.setdefault(key, {}).setdefault(name, 0)
+                    kinds[key][name] += 1
+        ax_msf.set_title(f"{TASK_TITLES[task]}: applied MSF before each collision", fontsize=9)
+        ax_msf.set_xlabel("s before the collision")
+        ax_msf.set_ylabel("applied MSF")
+        ax_lab.set_title("share of the colliding arm's labels that are coarse", fontsize=9)
+        ax_lab.set_xlabel("s before the collision")
+        ax_lab.set_ylim(-0.02, 1.02)
+        for ax in (ax_msf, ax_lab):
+            if ax.lines:
+                ax.legend(fontsize=7, loc="upper left")
+            else:
+                ax.text(0.5, 0.5, "no collisions" if ax is ax_msf or not kinds else "no collisions with an estimator",
+                        transform=ax.transAxes, ha="center")
+            ax.axvline(0.0, color="black", lw=1, ls="--")
+        top = sorted(kinds, key=lambda k: -sum(kinds[k].values()))[:8]
+        y = np.arange(len(top))
+        h = 0.8 / len(names)
+        for j, name in enumerate(names):
+            ax_kind.barh(y - 0.4 + h * (j + 0.5), [kinds[k].get(name, 0) for k in top], h,
+                         color=CONDITION_COLOURS[j % len(CONDITION_COLOURS)], label=name)
+        ax_kind.set_yticks(y, top, fontsize=7)
+        ax_kind.invert_yaxis()
+        ax_kind.set_title("collisions by object: goal (all trials)", fontsize=9)
+        if top:
+            ax_kind.legend(fontsize=7, loc="best")
+        else:
+            ax_kind.text(0.5, 0.5, "no collisions", transform=ax_kind.transAxes, ha="center")
+            ax_kind.set_xticks([])
+    fig.suptitle(f"{SIMULATION_NOTE}. Where and when the collisions happen", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def write(result, out: Path) -> list[Path]:  # noqa: ANN001
-    paths = [out / "metrics.png"] + [out / f"trajectories_{t}.png" for t in result.config.study.tasks]
+    paths = [out / "metrics.png", out / "collisions.png"] + [out / f"trajectories_{t}.png"
+                                                           for t in result.config.study.tasks]
     try:
         out.mkdir(parents=True, exist_ok=True)
         metrics_figure(result, paths[0])
-        for task, path in zip(result.config.study.tasks, paths[1:]):
+        collisions_figure(result, paths[1])
+        for task, path in zip(result.config.study.tasks, paths[2:]):
             trajectory_figure(result, task, path)
     except OSError as exc:
         raise InputError(f"cannot write the plots to {out}: {exc.strerror or exc}") from None
