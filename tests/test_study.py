@@ -427,3 +427,22 @@ def test_cli_sweep_draws_the_trade_off(tmp_path: Path, capsys) -> None:
     assert (tmp_path / "pareto.png").stat().st_size > 10_000
     rc = main(["study", "--out", str(tmp_path), "--sweep", "w_max=0.3", "--live"])
     assert rc == 2 and "\n" not in capsys.readouterr().err.strip()
+
+
+def test_the_operator_fit_reads_only_the_calibration_tasks_fixed_rows() -> None:
+    from sims.study import fit_operator
+
+    # a paper holding nothing but the peg transfer's two fixed rows: the fit's error needs no more
+    rows = {"small_msf": {"collisions": [0.5, 0.5], "clutch": [4.0, 2.0], "time_s": [100.0, 20.0],
+                          "path_m": [1.7, 0.4], "smoothness": [5.0, 1.0]},
+            "large_msf": {"collisions": [1.5, 1.0], "clutch": [0.3, 0.0], "time_s": [60.0, 10.0],
+                          "path_m": [1.9, 0.4], "smoothness": [6.0, 1.0]}}
+    sim = {"small_msf": {"collisions": 1.0, "clutches": 6.0, "time_s": 110.0, "path_length_m": 1.7},
+           "large_msf": {"collisions": 1.5, "clutches": 0.4, "time_s": 55.0, "path_length_m": 1.5}}
+    # (0.5/0.5)^2 + (2/2)^2 + (10/20)^2 + 0 + 0 + (0.1/0.1)^2 (an sd of 0 counts as 0.1) + (5/10)^2 + (0.4/0.4)^2
+    expected = 1.0 + 1.0 + 0.25 + 0.0 + 0.0 + 1.0 + 0.25 + 1.0
+    assert fit_operator.error(sim, {"rows": {"peg_transfer": rows}}, "peg_transfer") == pytest.approx(expected)
+    cfg = load_study_config(SHORT)
+    assert cfg.calibration.task == "peg_transfer"
+    moved = fit_operator.with_values(cfg, {"teleop.hand_workspace_radius": 0.2})
+    assert moved.teleop.hand_workspace_radius == 0.2 and moved.operator == cfg.operator
