@@ -10,6 +10,11 @@ The CLI turns each into a one-line message and a non-zero exit, never a tracebac
 """
 
 
+from __future__ import annotations
+
+from pydantic import ValidationError
+
+
 class SimsError(Exception):
     """Base class of every error SIMS raises on purpose."""
 
@@ -43,7 +48,7 @@ class ServicesError(SimsError):
     """Services this command drives did not come up, stopped, or did not answer in time."""
 
 
-def validation_errors(exc, indexes: bool = True) -> list[tuple[str, str, object]]:  # noqa: ANN001
+def validation_errors(exc: ValidationError, indexes: bool = True) -> list[tuple[str, str, object]]:
     """A pydantic ValidationError as (where, message, input) per error: where is the
     dotted field path (list indexes left out unless ``indexes``), the message without
     pydantic's "Value error, " prefix. The one formatting of pydantic's errors."""
@@ -54,7 +59,7 @@ def validation_errors(exc, indexes: bool = True) -> list[tuple[str, str, object]
     return out
 
 
-def first_error(exc, default: str) -> str:  # noqa: ANN001
+def first_error(exc: ValidationError, default: str) -> str:
     """``where: message`` of a ValidationError's first error (``default`` for where, at the top)."""
     where, msg, _ = validation_errors(exc)[0]
     return f"{where or default}: {msg}"

@@ -27,12 +27,15 @@ The contract, checked for every registered estimator by tests/test_estimator_con
 from __future__ import annotations
 
 from importlib.metadata import entry_points
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from pydantic import BaseModel, ValidationError
 
 from sims.errors import ConfigError, validation_errors
 from sims.messages import Features, FcmModel, Intent
+
+if TYPE_CHECKING:  # the settings validate their estimator sections through this module
+    from sims.config import Settings
 
 ENTRY_POINT_GROUP = "sims.estimators"
 
@@ -40,7 +43,7 @@ Estimate = tuple[tuple[float, float, float], int, float]
 _REAL = (float, int)
 
 
-def estimate_problem(estimate) -> str | None:  # noqa: ANN001
+def estimate_problem(estimate: Any) -> str | None:  # anything a plugin returned
     """Why an estimate may not be sent as an Intent (None: it may)."""
     try:
         scores, label, confidence = estimate
@@ -103,7 +106,7 @@ class IntentEstimator:
         return type(self).with_model is not IntentEstimator.with_model
 
     @classmethod
-    def from_settings(cls, settings, arm: str | None = None) -> IntentEstimator:  # noqa: ANN001
+    def from_settings(cls, settings: Settings, arm: str | None = None) -> IntentEstimator:
         return cls()
 
 
@@ -140,11 +143,11 @@ def validate_options(name: str, section: dict[str, Any]) -> BaseModel | None:
         raise ConfigError(f"setting 'estimators.{name}{'.' + where if where else ''}': {msg}") from None
 
 
-def options(settings, name: str) -> BaseModel | None:  # noqa: ANN001
+def options(settings: Settings, name: str) -> BaseModel | None:
     """The estimator ``name``'s own settings (its section, or its Options' defaults)."""
     return validate_options(name, dict(settings.estimators.get(name, {})))
 
 
-def create(name: str, settings, arm: str | None = None) -> IntentEstimator:  # noqa: ANN001
+def create(name: str, settings: Settings, arm: str | None = None) -> IntentEstimator:
     """Build the estimator registered under ``name``; imports it only when chosen."""
     return load(name).from_settings(settings, arm)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from sims.config import Settings
 from sims.errors import InputError, ModelRejected, first_error
 from sims.messages import FcmModel
 
@@ -26,7 +27,7 @@ FIT_M = 2.0  # the paper's fuzzifier
 FIT_WEIGHTS = (1.0, 1.0, 1.0)  # the paper's fusion weights
 
 
-def fit_defaults(settings) -> tuple[float, tuple[float, float, float]]:  # noqa: ANN001
+def fit_defaults(settings: Settings) -> tuple[float, tuple[float, float, float]]:
     """(m, weights) a fit uses: the settings' overrides, else the paper's."""
     m = FIT_M if settings.m is None else settings.m
     weights = FIT_WEIGHTS if settings.weights is None else tuple(settings.weights)

@@ -15,6 +15,7 @@ import re
 import tempfile
 from pathlib import Path
 
+from sims.config import Settings
 from sims.model import FcmModel, load_model
 
 _NAME = re.compile(r"^(left|right|both)-v(\d+)\.json$")
@@ -44,7 +45,7 @@ def latest(profile_dir: Path, arm: str) -> FcmModel | None:
     return None
 
 
-def starting_model(settings, arm: str) -> FcmModel:  # noqa: ANN001
+def starting_model(settings: Settings, arm: str) -> FcmModel:
     """The profile's newest model for the arm, else the model file (or the shipped one)."""
     if settings.profile_dir is not None:
         found = latest(settings.profile_dir, arm)

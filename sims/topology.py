@@ -18,11 +18,14 @@ liveliness token ``sims/{ns}/alive/{name}/...`` and stats key), hence its health
 
 from __future__ import annotations
 
+import argparse
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
+
+from sims.config import Settings
 
 ARM_CHOICES = ("left", "right")
 SOURCES = ("sim", "replay", "rmw_zenoh", "ros2dds")  # the bridge's
@@ -93,12 +96,12 @@ class Instance:
         return out
 
 
-def impls_of(settings, impls: list[str] | None = None) -> list[str]:  # noqa: ANN001
+def impls_of(settings: Settings, impls: list[str] | None = None) -> list[str]:
     """The estimator implementations to run: the arbiter's first, then the others, once each."""
     return list(dict.fromkeys([settings.arbiter_estimator, *(impls or [])]))
 
 
-def instances(settings, impls: list[str] | None = None, source: str = "sim",  # noqa: ANN001
+def instances(settings: Settings, impls: list[str] | None = None, source: str = "sim",
               input_path: Path | None = None, trainer: bool = False) -> list[Instance]:
     """Every instance ``sims up`` runs, in the table's order. ``source="none"``: no
     bridge (the kinematics come from elsewhere: sims replay, a bench)."""
@@ -119,7 +122,7 @@ def instances(settings, impls: list[str] | None = None, source: str = "sim",  # 
     return out
 
 
-def add_run_parsers(subparsers, common: Callable[[Any], None]) -> None:  # noqa: ANN001
+def add_run_parsers(subparsers: argparse._SubParsersAction, common: Callable[[argparse.ArgumentParser], None]) -> None:
     """``sims run NAME`` for every service, with its flags and the common ones."""
     for spec in SERVICES:
         p = subparsers.add_parser(spec.name, help=f"run the {spec.name}: {spec.help}")
@@ -129,7 +132,7 @@ def add_run_parsers(subparsers, common: Callable[[Any], None]) -> None:  # noqa:
         common(p)
 
 
-def run(args, settings) -> None:  # noqa: ANN001
+def run(args: argparse.Namespace, settings: Settings) -> None:
     """Run the service ``sims run`` was given, with its flags as keyword arguments."""
     spec = BY_NAME[args.service]
     kwargs = {a.dest: getattr(args, a.dest) for a in spec.args if a.kwarg}

@@ -26,7 +26,7 @@ def test_the_shipped_estimators_are_registered() -> None:
 
 
 @pytest.fixture(params=NAMES)
-def estimator(request) -> IntentEstimator:  # noqa: ANN001
+def estimator(request: pytest.FixtureRequest) -> IntentEstimator:
     return create(request.param, load_settings(), "left")
 
 
@@ -103,7 +103,7 @@ def test_speed_thresholds_come_from_its_own_section() -> None:
         load_settings(estimators={"nope": {}})
 
 
-def test_a_section_is_set_from_the_command_line_and_the_environment(monkeypatch) -> None:  # noqa: ANN001
+def test_a_section_is_set_from_the_command_line_and_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     args = build_parser().parse_args(["config", "show", "--set", "estimators.speed.thresholds=[0.3,0.7]"])
     assert tuple(settings_from_args(args).estimators["speed"]["thresholds"]) == (0.3, 0.7)
     monkeypatch.setenv("SIMS_ESTIMATORS", '{"speed": {"thresholds": [0.25, 0.75]}}')

@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import json
 import time
+from typing import TypeVar
 
 import msgpack
 import pytest
+from pydantic import BaseModel
 
 from services.feature_extractor.service import ExtractorService
 from services.intent_estimator.service import EstimatorService
@@ -17,8 +19,8 @@ from services.trainer.service import TrainerService
 from sims import keys
 from sims.bus import MemoryBus, Reply, intersects
 from sims.codec import decode, encode
-from sims.config import load_settings
-from sims.estimators import IntentEstimator
+from sims.config import Settings, load_settings
+from sims.estimators import Estimate, IntentEstimator
 from sims.messages import ArmKinematics, Features, Header, Intent, KinematicsFrame, ModelUpdate, Scale, Side
 from sims.model import load_model
 from sims.offline import Pipeline, closed_loop_sim
@@ -27,6 +29,7 @@ from sims.service import Service, attach, node_for
 from sims.topology import instances
 
 NS = "mem"
+M = TypeVar("M", bound=BaseModel)
 I3 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 
 
@@ -35,23 +38,23 @@ I3 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 INLINE = 1e6
 
 
-def settings(**over):  # noqa: ANN201
+def settings(**over: object) -> Settings:
     return load_settings(namespace=NS, **{"inline_budget_us": INLINE, **over})
 
 
 class Wired:
     """A service on a node on its own in-memory bus; ``put`` delivers as the bus would."""
 
-    def __init__(self, service: Service, bus: MemoryBus | None = None, **over) -> None:
+    def __init__(self, service: Service, bus: MemoryBus | None = None, **over: object) -> None:
         self.bus = bus or MemoryBus()
         self.service = service
         self.node: Node = node_for(service, settings(**over), bus=self.bus).__enter__()
         attach(service, self.node)
 
-    def put(self, key: str, message) -> None:  # noqa: ANN001
+    def put(self, key: str, message: BaseModel | bytes) -> None:
         self.bus.put(key, encode(message) if not isinstance(message, bytes) else message)
 
-    def sent(self, key: str, model):  # noqa: ANN001, ANN201
+    def sent(self, key: str, model: type[M]) -> list[M]:
         return [decode(p, model) for p in self.bus.sent_on(key)]
 
     def run_queued(self, seconds: float = 0.05) -> None:
@@ -165,7 +168,7 @@ def test_estimator_drops_an_estimate_that_breaks_the_contract() -> None:
     class Broken(IntentEstimator):
         name = "broken"
 
-        def estimate(self, f1: float, f2: float, f3: float):  # noqa: ANN201
+        def estimate(self, f1: float, f2: float, f3: float) -> Estimate:
             return (float("nan"), 0.5, 0.5), 1, 0.5
 
     service = EstimatorService(settings(), "left", "fixed")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 from bridge_dvrk.service import SOURCES as BRIDGE_SOURCES
 from sims import secure, topology
 from sims.cli import build_parser
@@ -34,7 +36,7 @@ def test_sims_up_runs_each_instance_once_processes_and_in_process_alike() -> Non
     assert all(callable(main) for _, main, _ in composed)
 
 
-def test_adding_a_service_is_one_entry(monkeypatch) -> None:  # noqa: ANN001
+def test_adding_a_service_is_one_entry(monkeypatch: pytest.MonkeyPatch) -> None:
     arm = topology.Arg("--arm", "arm", {"required": True, "choices": topology.ARM_CHOICES})
     extra = topology.ServiceSpec("watcher", "sims.recorder:main", "a test entry", (arm,), per="arm")
     monkeypatch.setattr(topology, "SERVICES", (*topology.SERVICES, extra))
