@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 from typing import TypeVar
 
 import msgpack
+import numpy as np
 import pytest
 from pydantic import BaseModel
 
@@ -24,6 +26,7 @@ from sims.estimators import Estimate, IntentEstimator
 from sims.messages import ArmKinematics, Features, Header, Intent, KinematicsFrame, ModelUpdate, Scale, Side
 from sims.model import load_model
 from sims.offline import Pipeline, closed_loop_sim
+from sims.profiles import save as save_profile
 from sims.runtime import Node
 from sims.service import Service, attach, node_for
 from sims.topology import instances
@@ -338,3 +341,31 @@ def test_the_pipelines_services_in_memory_give_the_offline_trace() -> None:
     for w in wired:
         assert not w.service.dropped, (w.service.name, w.service.dropped)
         w.close()
+
+
+def test_a_trainers_refit_reaches_the_estimator_and_the_profile_in_memory(tmp_path: Path) -> None:
+    """The trainer's glue end to end: features buffered into a sequence, the fit on its
+    background thread, the result handed back to the worker, saved in the profile,
+    published; the estimator on the same bus swaps to it."""
+    fast = {"trainer": {"min_points": 120, "refit_interval_s": 0, "min_fpc": 0.4}, "profiles_dir": tmp_path,
+            "user": "alice"}
+    save_profile(tmp_path / "alice", "both", load_model().model_copy(update={"version": 1}))
+    bus = MemoryBus()
+    trainer = Wired(TrainerService(settings(**fast)), bus, **fast)
+    est = Wired(EstimatorService(settings(**fast), "left", "fcm"), bus, **fast)
+    est.run_queued(0.01)  # its first question answered (the trainer's current model: its own)
+    rng = np.random.default_rng(0)
+    for seq in range(600):  # fine, then coarse motion: a spread the QCD rule keeps
+        level = 0.1 if (seq // 100) % 2 == 0 else 0.8
+        f1, f2, f3 = np.clip(level + 0.05 * rng.standard_normal(3), 0, 1)
+        bus.put(keys.features(NS, "left"), encode(Features(header=header(seq), arm="left", f1=f1, f2=f2, f3=f3)))
+    deadline = time.monotonic() + 20
+    while not bus.sent_on(keys.model(NS, "left")) and time.monotonic() < deadline:
+        trainer.run_queued(0.05)  # buffers, then the fit's result comes back through call_soon
+    (update,) = [decode(p, ModelUpdate) for p in bus.sent_on(keys.model(NS, "left"))][:1]
+    assert update.model.version == 2 and update.arm == "left"
+    assert (tmp_path / "alice" / "left-v0002.json").is_file()
+    assert est.service.state.estimator.model_version == 2 and est.service.state.swaps == 1
+    assert trainer.service.report()["left_accepted"] == 1
+    est.close()
+    trainer.close()
