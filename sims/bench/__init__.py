@@ -142,7 +142,11 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
         task = bar.add_task("bench", total=sum(estimate.values()))
 
         def step(name: str, detail: str = "") -> None:
-            bar.update(task, description=f"{name}{', ' + detail if detail else ''}")
+            text = f"{name}{', ' + detail if detail else ''}"
+            bar.update(task, description=text)
+            if not console.is_terminal:  # no live bar in a log: a line per step, with what is left
+                left = bar.tasks[0].time_remaining
+                console.print(f"{text} ..." + (f" (about {left / 60:.0f} min left)" if left else ""))
 
         def done(name: str) -> None:
             bar.advance(task, estimate[name])
@@ -164,6 +168,7 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                 name = f"live {mode} {rate:g} Hz"
                 pipes, floors, shaped = [], [], []
                 others: dict[str, list] = {s: [] for s in peers.SYSTEMS if reasons[(s, mode)] is None}
+                failed: dict[str, list[str]] = {}
                 for k in range(runs):
                     # interleaved: every system sees the machine as it is in this round
                     step(name, f"run {k + 1}/{runs}: zenoh floor")
@@ -174,7 +179,10 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                     shaped.append(live.floor(mode, rate, SECONDS[rate], port + 2, topology="pipeline"))
                     for j, system in enumerate(others):
                         step(name, f"run {k + 1}/{runs}: {system} chain")
-                        others[system].append(peers.run(system, mode, rate, SECONDS[rate], port + 3 + j))
+                        try:
+                            others[system].append(peers.run(system, mode, rate, SECONDS[rate], port + 3 + j))
+                        except Exception as exc:  # noqa: BLE001 - a peer's failure is a figure too
+                            failed.setdefault(system, []).append(f"{type(exc).__name__}: {exc}")
                     port += 5
                 entry = {"rate_hz": rate, "mode": mode, **_latency(pipes),
                          "max_us": round(statistics.median(max(r.latency_us) for r in pipes)),
@@ -182,13 +190,15 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                 entry["p99_ratio"] = round(entry["p99_us"] / entry["floor_p99_us"], 2)
                 entry["p99_ratio_shaped"] = round(entry["p99_us"] / entry["shaped_floor_p99_us"], 2)
                 for system in peers.SYSTEMS:
-                    if system in others:
+                    if others.get(system):
                         pe = _peer_entry(system, mode, rate, others[system])
+                        if system in failed:
+                            pe["failed_runs"] = failed[system]
                         result["peers"].append(pe)
                         entry[f"p99_ratio_{system}"] = round(entry["p99_us"] / pe["p99_us"], 2)
                     else:
-                        result["peers"].append({"system": system, "mode": mode, "rate_hz": rate,
-                                                "not_run": reasons[(system, mode)]})
+                        why = reasons[(system, mode)] or "every run failed: " + "; ".join(failed.get(system, []))
+                        result["peers"].append({"system": system, "mode": mode, "rate_hz": rate, "not_run": why})
                 result["live"].append(entry)
                 if rate in (60.0, 1000.0):
                     for rs in (pipes, floors, shaped):  # the services, then the floors' relays, same run

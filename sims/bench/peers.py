@@ -5,9 +5,9 @@ bytes, stamped as they are sent) and the same warm-up.
 
 - ``cyclonedds``: Eclipse Cyclone DDS's Python binding, the DDS under ROS 2 (the stand-in
   for an rclpy pipeline): reliable QoS, keep-all history, loopback only (no multicast,
-  the peer named), a domain of its own per run. Each relay is a listener that takes a
-  sample and writes it on, on Cyclone's own thread. As processes (one per relay) or in
-  one process (all three relays on one participant).
+  the peer named), a domain of its own per run. As processes, each relay a listener
+  that takes a sample and writes it on, on Cyclone's own thread; in one process, the
+  three relays each on a participant and a thread of its own.
 - ``dora``: a dora-rs dataflow of Python nodes (``dora run``, no coordinator), source,
   3 relays, sink; every input with a queue of 1,000 (dora's default of 10 drops the
   oldest silently). dora's nodes are processes; there is no one-process variant.
@@ -85,25 +85,50 @@ def _cyclone():  # noqa: ANN202 - the binding, imported only when a Cyclone peer
     # the binding resolves as names of this module
     Blob = dataclass(type("Blob", (IdlStruct,), {"__annotations__": {"data": sequence[uint8]}}, typename="sims_bench::Blob"))
 
-    qos = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepAll,
+    # a writer blocks (reliable, keep-all) while its readers are behind: as long as 10 s
+    # before it fails, so that a slow moment on a shared machine delays, not ends, a run
+    qos = Qos(Policy.Reliability.Reliable(duration(seconds=10)), Policy.History.KeepAll,
               Policy.Durability.Volatile)
     return DomainParticipant, Topic, DataReader, DataWriter, Listener, Blob, qos
 
 
-def cyclone_relays(domain: int, hops: list[str]) -> list:
-    """On one participant, a relay for each consecutive pair of ``hops`` (topic names):
-    take every sample and write it on, from Cyclone's listener thread."""
+def cyclone_relays(domain: int, hops: list[str], stop: threading.Event) -> list:
+    """A relay for each consecutive pair of ``hops`` (topic names): take every sample and
+    write it on. One relay: from Cyclone's listener, on Cyclone's thread (as Zenoh's
+    callbacks). Several in one process: each on a participant and a thread of its own
+    (on one participant, from listeners or threads, the chain stalled at 1 kHz until the
+    source's writer timed out)."""
     DomainParticipant, Topic, DataReader, DataWriter, Listener, Blob, qos = _cyclone()
+    from cyclonedds.util import duration
+
     dp = DomainParticipant(domain)
     keep: list = [dp]
-    for a, b in zip(hops, hops[1:]):
+    pairs = list(zip(hops, hops[1:]))
+    for a, b in pairs:
+        if len(pairs) > 1:
+            dp = DomainParticipant(domain)
+            keep.append(dp)
         writer = DataWriter(dp, Topic(dp, b, Blob, qos=qos), qos=qos)
 
         def on_data(reader, writer=writer) -> None:  # noqa: ANN001
             for s in reader.take(N=64):
-                writer.write(s)
+                if isinstance(s, Blob):  # not an instance's end (a writer gone)
+                    writer.write(s)
 
-        keep += [writer, DataReader(dp, Topic(dp, a, Blob, qos=qos), qos=qos, listener=Listener(on_data_available=on_data))]
+        if len(pairs) == 1:
+            keep += [writer, DataReader(dp, Topic(dp, a, Blob, qos=qos), qos=qos,
+                                        listener=Listener(on_data_available=on_data))]
+            continue
+        reader = DataReader(dp, Topic(dp, a, Blob, qos=qos), qos=qos)
+
+        def pump(reader=reader, writer=writer) -> None:  # noqa: ANN001
+            while not stop.is_set():
+                for s in reader.take_iter(timeout=duration(milliseconds=200)):
+                    if isinstance(s, Blob):
+                        writer.write(s)
+
+        keep += [writer, reader, threading.Thread(target=pump, daemon=True)]
+        keep[-1].start()
     return keep
 
 
@@ -127,7 +152,8 @@ def cyclone(mode: str, rate_hz: float, seconds: float, port: int) -> live.Result
 
         def on_data(reader) -> None:  # noqa: ANN001 - stamped on Cyclone's thread as it arrives
             for s in reader.take(N=64):
-                got.append((time.time_ns(), bytes(s.data)))
+                if isinstance(s, Blob):
+                    got.append((time.time_ns(), bytes(s.data)))
             arrived.set()
 
         writer = DataWriter(dp, Topic(dp, hops[0], Blob, qos=qos), qos=qos)
@@ -259,7 +285,7 @@ def main(argv: list[str]) -> None:
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
-        keep = cyclone_relays(int(rest[0]), rest[1:])
+        keep = cyclone_relays(int(rest[0]), rest[1:], stop)
         stop.wait()
         del keep
     elif role == "dora-source":
