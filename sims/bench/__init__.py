@@ -145,7 +145,8 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
             text = f"{name}{', ' + detail if detail else ''}"
             bar.update(task, description=text)
             if not console.is_terminal:  # no live bar in a log: a line per step, with what is left
-                left = bar.tasks[0].time_remaining
+                t = bar.tasks[0]
+                left = (t.total - t.completed) * (time.monotonic() - t0) / t.completed if t.completed else None
                 console.print(f"{text} ..." + (f" (about {left / 60:.0f} min left)" if left else ""))
 
         def done(name: str) -> None:
