@@ -116,8 +116,10 @@ def test_peer_entry_has_bench_json_fields() -> None:
                       [{"service": f"r{i}", "cpu_pct": c} for i, c in enumerate((2.0, 4.0, 6.0))])]
     e = _peer_entry("cyclonedds", "processes", 100.0, rs)
     assert e == {"system": "cyclonedds", "mode": "processes", "rate_hz": 100.0, "p50_us": e["p50_us"],
-                 "p99_us": e["p99_us"], "max_us": 10000, "sent": 100, "received": 99, "cpu_pct": 4.0, "relays": 3}
+                 "p99_us": e["p99_us"], "max_us": 10000, "sent": 100, "received": 99, "cpu_pct": 4.0, "processes": 3}
     assert e["p50_us"] <= e["p99_us"] <= e["max_us"]
+    one = [live.Result(100.0, "in_process", [1.0], 1, 1, [{"service": "all", "cpu_pct": 9.0}])]
+    assert _peer_entry("cyclonedds", "in_process", 100.0, one)["cpu_pct"] == 3.0  # per relay, of three
 
 
 def test_scale_through_a_router_counts_every_scale_and_the_routers_cpu() -> None:

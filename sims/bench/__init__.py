@@ -95,13 +95,16 @@ def machine() -> dict:
 
 def _peer_entry(system: str, mode: str, rate: float, results: list) -> dict:  # noqa: ANN001
     """A peer's figures as bench.json's ``peers`` list has them; cpu_pct is per relay
-    (the mean of the relays', or the one process's when they share one)."""
+    (the relays' processes together, over the chain's relays: the one process's share
+    when they run in one)."""
     e = {"system": system, "mode": mode, "rate_hz": rate, **_latency(results),
          "max_us": round(statistics.median(max(r.latency_us) for r in results))}
     e = {k: e[k] for k in ("system", "mode", "rate_hz", "p50_us", "p99_us", "max_us", "sent", "received")}
-    per_run = [statistics.mean(c["cpu_pct"] for c in r.cpu) for r in results]
+    from sims.bench.peers import RELAYS
+
+    per_run = [sum(c["cpu_pct"] for c in r.cpu) / RELAYS for r in results]
     e["cpu_pct"] = round(statistics.median(per_run), 2)
-    e["relays"] = len(results[0].cpu)
+    e["processes"] = len(results[0].cpu)
     return e
 
 
