@@ -57,9 +57,9 @@ Handler = Callable[[Any, int], BaseModel | None]  # (message, rx_ns) -> what to 
 ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 # A thread that wants the interpreter lock waits up to the switch interval (5 ms by default)
 # for the one holding it; a service has Zenoh's thread, a worker and timers. At 0.5 ms,
-# measured side by side (python -m sims.bench.levers switch): the pipeline's p99 at 1 kHz
-# 22.8 -> 15.6 ms as processes and 146 -> 26 ms in one process (medians of 3 interleaved
-# runs, a loaded machine), about the same CPU.
+# measured side by side (python -m sims.bench.levers switch, three passes on a loaded
+# machine): the pipeline's p99 at 1 kHz fell 1.5x to 9x as processes and in one process,
+# at 100 Hz it moved within the noise (the p50 up to 0.26 ms higher); CPU about the same.
 SWITCH_INTERVAL_S = 0.0005
 RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2}
 TX_QUEUE_BATCHES = 16
