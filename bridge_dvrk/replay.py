@@ -76,29 +76,30 @@ def read_jigsaws(path: Path | str) -> list[KinematicsFrame]:
         if not all(math.isfinite(x) for x in row):
             raise InputError(f"{path}:{lineno}: non-finite value")
         k = len(frames)
-        frames.append(
-            KinematicsFrame.model_construct(
-                header=Header.model_construct(seq=k, stamp_ns=_stamp_ns(k, JIGSAWS_RATE_HZ), schema_version=1),
-                left=ArmKinematics.model_construct(
-                    leader=_side(row, _OFFSETS["left_leader"]),
-                    follower=_side(row, _OFFSETS["left_follower"]),
-                    following=True,
-                    gripper=row[_OFFSETS["left_leader"] + 18],
-                ),
-                right=ArmKinematics.model_construct(
-                    leader=_side(row, _OFFSETS["right_leader"]),
-                    follower=_side(row, _OFFSETS["right_follower"]),
-                    following=True,
-                    gripper=row[_OFFSETS["right_leader"] + 18],
-                ),
-                clutch=False,
-                stale=False,
-                phase=None,
-            )
-        )
+        try:
+            frame = _jigsaws_frame(row, k)
+        except ValueError as exc:  # scipy: a block's 3x3 is no rotation (zero or negative determinant)
+            raise InputError(f"{path}:{lineno}: a rotation block is not a rotation matrix "
+                             f"({str(exc).splitlines()[0].split(' in rotation')[0].strip(' .')})") from None
+        frames.append(frame)
     if not frames:
         raise InputError(f"{path}: no frames")
     return frames
+
+
+def _jigsaws_frame(row: list[float], k: int) -> KinematicsFrame:
+    def arm(leader: str, follower: str) -> ArmKinematics:
+        return ArmKinematics.model_construct(leader=_side(row, _OFFSETS[leader]), follower=_side(row, _OFFSETS[follower]),
+                                             following=True, gripper=row[_OFFSETS[leader] + 18])
+
+    return KinematicsFrame.model_construct(
+        header=Header.model_construct(seq=k, stamp_ns=_stamp_ns(k, JIGSAWS_RATE_HZ), schema_version=1),
+        left=arm("left_leader", "left_follower"),
+        right=arm("right_leader", "right_follower"),
+        clutch=False,
+        stale=False,
+        phase=None,
+    )
 
 
 def _is_float(s: str) -> bool:

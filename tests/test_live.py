@@ -203,11 +203,15 @@ def test_arbiter_fails_safe_when_intent_stops(bus) -> None:
 
 
 def test_cli_errors_are_one_line(tmp_path) -> None:
+    block = ["0.1"] * 3 + ["1", "0", "0", "0", "1", "0", "0", "0", "1"] + ["0.1"] * 7  # position, rotation, ...
     bad = tmp_path / "bad.txt"
-    bad.write_text(" ".join(["0.1"] * 76) + "\n" + " ".join(["0.1"] * 75) + "\n")
+    bad.write_text(" ".join(block * 4) + "\n" + " ".join(["0.1"] * 75) + "\n")
+    norot = tmp_path / "norot.txt"
+    norot.write_text(" ".join(["0.1"] * 76) + "\n")
     cases = [
         (("offline", str(tmp_path / "missing.txt"), "--out", str(tmp_path / "o.csv")), "not found"),
         (("offline", str(bad), "--out", str(tmp_path / "o.csv")), "bad.txt:2: expected 76 numbers, got 75"),
+        (("offline", str(norot), "--out", str(tmp_path / "o.csv")), "norot.txt:1: a rotation block is not a rotation"),
         (("config", "show", "--set", "msf_min=0.5"), "msf_min"),
         (("config", "show", "--set", "weights=[0,0,0]"), "weights"),
         (("config", "show", "--set", "m=1"), "'m'"),

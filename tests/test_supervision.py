@@ -121,6 +121,10 @@ def test_a_permanent_error_is_given_up_with_the_childs_line(bus, tmp_path, case)
     took = time.monotonic() - t0
     assert r.returncode == 2, (took, r.stderr)
     last = lines_of(r.stderr)[-1]
+    if case == "missing-replay-input":
+        # sims up reads a replay's input for its rate before anything starts: refused at once
+        assert lines_of(r.stderr) == [last] and last.startswith("sims: error: input file not found"), r.stderr
+        return
     assert last.startswith("sims: error: ") and "3 times in a row" in last and needle in last, r.stderr
     assert "Traceback" not in r.stderr
     assert took < 35, f"gave up after {took:.1f} s"
