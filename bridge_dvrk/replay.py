@@ -93,7 +93,7 @@ def _jigsaws_frame(row: list[float], k: int) -> KinematicsFrame:
                                              following=True, gripper=row[_OFFSETS[leader] + 18])
 
     return KinematicsFrame.model_construct(
-        header=Header.model_construct(seq=k, stamp_ns=_stamp_ns(k, JIGSAWS_RATE_HZ), schema_version=1),
+        header=Header.model_construct(seq=k, stamp_ns=_stamp_ns(k, JIGSAWS_RATE_HZ)),
         left=arm("left_leader", "left_follower"),
         right=arm("right_leader", "right_follower"),
         clutch=False,
@@ -182,7 +182,7 @@ def restamp(frames: list[KinematicsFrame], start_ns: int) -> Iterator[Kinematics
     t0 = frames[0].header.stamp_ns
     for f in frames:
         h = f.header
-        yield f.model_copy(update={"header": Header.model_construct(seq=h.seq, stamp_ns=start_ns + h.stamp_ns - t0, schema_version=1)})
+        yield f.model_copy(update={"header": Header.model_construct(seq=h.seq, stamp_ns=start_ns + h.stamp_ns - t0)})
 
 
 def at_source_rate(settings: Settings, frames: list[KinematicsFrame]) -> Settings:

@@ -29,6 +29,7 @@ from sims.errors import ConfigError, DecodeError
 from sims.messages import LABELS, Intent, KinematicsFrame, Scale
 from sims.runtime import Composition, Node, Percentiles, install_signal_handlers, instance_name
 from sims.streams import new_source_id, with_source
+from sims.topology import SOURCES
 
 if TYPE_CHECKING:  # the ROS side (rosbags, scipy) loads only for the ROS sources
     from bridge_dvrk.assembler import FrameAssembler
@@ -39,7 +40,6 @@ if TYPE_CHECKING:  # the ROS side (rosbags, scipy) loads only for the ROS source
 log = logging.getLogger("sims.bridge")
 
 REPLAY_LEAD_NS = 200_000_000  # after the first subscriber appears: let the others find us too
-SOURCES = ("sim", "replay", "rmw_zenoh", "ros2dds")
 ROS_SOURCES = ("rmw_zenoh", "ros2dds")
 
 

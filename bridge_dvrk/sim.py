@@ -250,7 +250,7 @@ class SimSurgeon:
                 )
             )
         return KinematicsFrame.model_construct(
-            header=Header.model_construct(seq=seq, stamp_ns=stamp_ns, schema_version=1),
+            header=Header.model_construct(seq=seq, stamp_ns=stamp_ns),
             left=arms[0],
             right=arms[1],
             clutch=clutch,
