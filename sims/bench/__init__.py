@@ -184,7 +184,10 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                     for j, system in enumerate(others):
                         step(name, f"run {k + 1}/{runs}: {system} chain")
                         try:
-                            others[system].append(peers.run(system, mode, rate, SECONDS[rate], port + 3 + j))
+                            r = peers.run(system, mode, rate, SECONDS[rate], port + 3 + j)
+                            if not r.latency_us:
+                                raise RuntimeError(f"nothing arrived of {r.sent} sent")
+                            others[system].append(r)
                         except Exception as exc:  # noqa: BLE001 - a peer's failure is a figure too
                             failed.setdefault(system, []).append(f"{type(exc).__name__}: {exc}")
                     port += 5
