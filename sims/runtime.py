@@ -518,7 +518,12 @@ def install_signal_handlers(stop: threading.Event) -> None:
         return
 
     def handler(signum: int, frame: object) -> None:
-        stop.set()
+        # Not stop.set() here: a handler runs between two bytecodes of the main thread,
+        # possibly inside another handler's stop.set(), whose lock it would then wait for
+        # for good (a burst of SIGTERMs, e.g. the parent-death signal and a kill, hung a
+        # bridge that way). Reading the flag takes no lock; a thread sets it.
+        if not stop.is_set():
+            threading.Thread(target=stop.set, name="stop", daemon=True).start()
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)

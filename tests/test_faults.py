@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -288,3 +289,45 @@ def test_a_timer_that_returns_a_delay_sleeps_that_long(bus) -> None:
     assert 3 <= len(calls) <= 5  # at 0, 0.3, 0.6, 0.9 s; at 0.02 s it would be about 50
     gaps = [b - a for a, b in zip(calls, calls[1:])]
     assert all(g >= 0.29 for g in gaps)
+
+
+SPINNING_NODE = """
+import sys
+from sims.config import load_settings
+from sims.runtime import Node
+settings = load_settings(namespace="burst", zenoh={"connect": [sys.argv[1]]})
+with Node(settings, "test", "burst") as node:
+    print("up", flush=True)
+    node.spin()
+print("stopped", flush=True)
+"""
+
+
+def test_a_burst_of_sigterms_stops_a_service_rather_than_hanging_it() -> None:
+    """A child of sims up gets the parent-death SIGTERM and maybe a kill of its own at
+    once: handlers nested in the main thread must not wait for each other's lock (before
+    the fix, 9 of 10 such processes hung for good)."""
+    for _ in range(2):
+        p = subprocess.Popen([sys.executable, "-c", SPINNING_NODE, f"tcp/127.0.0.1:{free_port()}"],
+                             stdout=subprocess.PIPE, text=True)
+        try:
+            assert p.stdout.readline().strip() == "up"
+            time.sleep(0.2)  # in its loop, handlers installed
+
+            def send() -> None:
+                for _ in range(2000):
+                    try:
+                        os.kill(p.pid, signal.SIGTERM)
+                    except ProcessLookupError:
+                        return
+
+            senders = [threading.Thread(target=send) for _ in range(3)]
+            for t in senders:
+                t.start()
+            for t in senders:
+                t.join()
+            assert p.wait(timeout=10) == 0
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
