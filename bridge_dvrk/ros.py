@@ -28,6 +28,7 @@ import struct
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
@@ -188,8 +189,6 @@ class Cdr:
 
     def intent(self, label: int, confidence: float, scores: tuple[float, float, float]) -> bytes:
         """An Intent as std_msgs/Float64MultiArray (see :func:`results_topics`)."""
-        import numpy as np
-
         T = self._store.types
         dim = T["std_msgs/msg/MultiArrayDimension"](label=INTENT_LAYOUT, size=5, stride=5)
         layout = T["std_msgs/msg/MultiArrayLayout"](dim=[dim], data_offset=0)
@@ -259,6 +258,13 @@ def value(msg: object) -> float:
     v = float(msg.data)  # type: ignore[attr-defined]
     _finite((v,), "scale")
     return v
+
+
+def read_message(topic: Topic, msg: object) -> tuple[object, int | None]:
+    """A decoded message's value and, for a stream topic, its header stamp (ns; never
+    zero): the rules every robot sample meets, live or from a bag."""
+    stamp = header_stamp_ns(msg) if topic.role in STAMPED else None
+    return READERS[topic.role](msg), stamp
 
 
 READERS = {"pose": pose, "twist": linear_velocity, "gripper": gripper_angle, "clutch": clutch_pressed,
@@ -401,6 +407,4 @@ class DvrkReader:
     def read(self, topic: Topic, key: str, payload: bytes) -> tuple[object, int | None]:
         """The value and, for a stream topic, its header stamp (ns; never zero)."""
         self.scheme.check(topic, key)
-        msg = self.cdr.decode(payload, topic.type)
-        stamp = header_stamp_ns(msg) if topic.role in STAMPED else None
-        return READERS[topic.role](msg), stamp
+        return read_message(topic, self.cdr.decode(payload, topic.type))

@@ -37,13 +37,11 @@ from bridge_dvrk.ros import (
     JOINT_STATE,
     JOY,
     POSE,
-    STAMPED,
     TWIST,
     Cdr,
     DvrkTopics,
     Topic,
-    header_stamp_ns,
-    READERS,
+    read_message,
     results_topics,
 )
 from sims.config import DvrkSettings
@@ -169,9 +167,7 @@ def _assemble(reader, conns, by_name: dict[str, Topic], d: DvrkSettings, bag: Ba
                 msg = reader.deserialize(raw, conn.msgtype)
             except Exception as exc:  # noqa: BLE001  (rosbags: bad bytes)
                 raise DecodeError("cdr", str(exc)) from None
-            if topic.role in STAMPED:
-                header_stamp_ns(msg)
-            value = READERS[topic.role](msg)
+            value, _ = read_message(topic, msg)
         except DecodeError as exc:
             bag.dropped[exc.reason] += 1
             continue

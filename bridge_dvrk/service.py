@@ -257,6 +257,35 @@ def _ros_main(settings: Settings, source: str, duration_s: float | None, composi
         waiting_since = time.monotonic()
         warned = False
 
+        def report() -> None:
+            """Once a stats period, not every tick: what the bridge waits for (logged when it
+            changes, a warning once it has lasted), and the extras of its stats."""
+            nonlocal waiting, waiting_since, warned
+            now_s = time.monotonic()
+            msf_stale = scale.stale(time.time_ns())
+            link.state.not_following = tuple(p for arm, p in pairs.items() if not assembler.is_following(arm))
+            link.state.msf_stale = msf_stale
+            now_waiting = diagnose(link.state)
+            if now_waiting != waiting:
+                waiting, waiting_since, warned = now_waiting, now_s, False
+                log.info("bridge: %s", "; ".join(waiting) if waiting else "all inputs arriving")
+            elif waiting and not warned and now_s - waiting_since > STILL_WAITING_S:
+                warned = True
+                log.warning("bridge: still waiting after %.0f s: %s", STILL_WAITING_S, "; ".join(waiting))
+            known = [m for m in mismatch.values() if m is not None]
+            node.extra.update(
+                seq=seq, msf=scale.msf, msf_stale=int(msf_stale), clutch=int(assembler.clutch),
+                following_left=int(assembler.is_following("left")), following_right=int(assembler.is_following("right")),
+                waiting_for_poses=int(not assembler.ready), stale_frames=stale_frames,
+                set_scale_sent=sent, scale_mismatches=mismatches,
+                scale_mismatch=int(any(known)) if known else None,
+                robot_linked=int(link.state.linked), robot_nodes=link.state.robot_nodes,
+                ros_distro=link.state.distro, stamp_lag_ms_p50=inputs.stamp_lag_ms.p(0.5),
+                waiting="; ".join(waiting),
+                **{f"held_{reason}": n for reason, n in held_by.items()},
+            )
+
+        node.before_stats(report)
         install_signal_handlers(node.stop)
         period_ns, start, tick = round(1e9 / settings.rate_hz), time.time_ns(), 0
         deadline = None if duration_s is None else time.monotonic() + duration_s
@@ -291,26 +320,5 @@ def _ros_main(settings: Settings, source: str, duration_s: float | None, composi
                 now_mismatch = sink.mismatch(now_s)
                 mismatches += bool(now_mismatch) and not mismatch[arm]
                 mismatch[arm] = now_mismatch
-            link.state.not_following = tuple(p for arm, p in pairs.items() if not assembler.is_following(arm))
-            link.state.msf_stale = msf_stale
-            now_waiting = diagnose(link.state)
-            if now_waiting != waiting:
-                waiting, waiting_since, warned = now_waiting, now_s, False
-                log.info("bridge: %s", "; ".join(waiting) if waiting else "all inputs arriving")
-            elif waiting and not warned and now_s - waiting_since > STILL_WAITING_S:
-                warned = True
-                log.warning("bridge: still waiting after %.0f s: %s", STILL_WAITING_S, "; ".join(waiting))
-            known = [m for m in mismatch.values() if m is not None]
-            node.extra.update(
-                seq=seq, msf=scale.msf, msf_stale=int(msf_stale), clutch=int(assembler.clutch),
-                following_left=int(assembler.is_following("left")), following_right=int(assembler.is_following("right")),
-                waiting_for_poses=int(not assembler.ready), stale_frames=stale_frames,
-                set_scale_sent=sent, scale_mismatches=mismatches,
-                scale_mismatch=int(any(known)) if known else None,
-                robot_linked=int(link.state.linked), robot_nodes=link.state.robot_nodes,
-                ros_distro=link.state.distro, stamp_lag_ms_p50=inputs.stamp_lag_ms.p(0.5),
-                waiting="; ".join(waiting),
-                **{f"held_{reason}": n for reason, n in held_by.items()},
-            )
         node.extra["finished"] = 1
         node.serve_until(time.time_ns() + 200_000_000)  # let the last stats go out

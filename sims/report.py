@@ -102,10 +102,7 @@ def load_trace(path: Path, settings: Settings) -> Trace:
     n = len(frames)
     # (seq, stamp) is unique even where a source restarted its seq in one recording
     index = {(f.header.seq, f.header.stamp_ns): i for i, f in enumerate(frames)}
-    scores = {a: np.full((n, 3), np.nan) for a in ARMS}
-    labels = {a: np.full(n, -1, dtype=int) for a in ARMS}
-    msf_arm = {a: np.full(n, np.nan) for a in ARMS}
-    msf = np.full(n, np.nan)
+    scores, labels, msf_arm, msf = _unlabelled(n)
     impl = settings.arbiter_estimator if settings.arbiter_estimator in intents else (
         Counter({k: len(v) for k, v in intents.items()}).most_common(1)[0][0] if intents else None)
     if impl is not None and scales:
@@ -140,6 +137,12 @@ def _trace(frames: list[KinematicsFrame], scores: dict[str, np.ndarray], labels:
     )
 
 
+def _unlabelled(n: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:
+    """Scores, labels, each arm's MSF and the applied MSF for n frames, none known yet."""
+    return ({a: np.full((n, 3), np.nan) for a in ARMS}, {a: np.full(n, -1, dtype=int) for a in ARMS},
+            {a: np.full(n, np.nan) for a in ARMS}, np.full(n, np.nan))
+
+
 def _run_offline(frames: list[KinematicsFrame], settings: Settings, scores: dict[str, np.ndarray],
                  labels: dict[str, np.ndarray], msf_arm: dict[str, np.ndarray], msf: np.ndarray) -> None:
     """Labels and MSF of a recording that has none: the offline pipeline, at the source's rate."""
@@ -161,10 +164,7 @@ def _bag_trace(path: Path, settings: Settings) -> Trace:
 
     bag = read_bag(path, settings.dvrk)
     frames, n = bag.frames, len(bag.frames)
-    scores = {a: np.full((n, 3), np.nan) for a in ARMS}
-    labels = {a: np.full(n, -1, dtype=int) for a in ARMS}
-    msf_arm = {a: np.full(n, np.nan) for a in ARMS}
-    msf = np.full(n, np.nan)
+    scores, labels, msf_arm, msf = _unlabelled(n)
     _run_offline(frames, settings, scores, labels, msf_arm, msf)
     fmt = "rosbag2" if bag.has_clutch else "rosbag2 without a clutch topic"
     return _trace(frames, scores, labels, msf_arm, msf,

@@ -541,6 +541,24 @@ def background_priority() -> None:
         pass
 
 
+def stop_processes(procs, grace_s: float = 5.0) -> None:  # noqa: ANN001
+    """SIGTERM to every process still running, then SIGKILL to any that has not exited
+    within ``grace_s`` (the processes share one grace period)."""
+    import subprocess
+
+    procs = [p for p in procs if p is not None]
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
 def free_port() -> int:
     """A loopback TCP port free now (for a private bus: tests, benchmarks)."""
     with socket.socket() as s:

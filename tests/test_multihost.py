@@ -14,6 +14,7 @@ import time
 
 import pytest
 
+from sims.runtime import stop_processes
 from tests.conftest import pipeline
 
 pytestmark = pytest.mark.integration
@@ -118,11 +119,4 @@ def test_pipeline_across_three_hosts(hosts) -> None:
                                    links["bridge"][1]], capture_output=True)
             assert ping.returncode != 0
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)

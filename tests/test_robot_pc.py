@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from sims.runtime import stop_processes
 from tests.conftest import wait_until
 from tests.test_multihost import can_netns, sh
 
@@ -65,17 +66,10 @@ class Host:
         return p
 
     def stop(self, p: subprocess.Popen) -> None:
-        if p.poll() is None:
-            p.terminate()
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_processes([p])
 
     def stop_all(self) -> None:
-        for p in reversed(self.procs):
-            self.stop(p)
+        stop_processes(reversed(self.procs))
 
 
 class Robot:

@@ -26,7 +26,7 @@ from sims.bench import relay
 from sims.codec import decode, encode
 from sims.config import load_settings
 from sims.messages import Header, KinematicsFrame, Scale
-from sims.runtime import zenoh_config
+from sims.runtime import stop_processes, zenoh_config
 
 WARMUP_S = 2.0
 HOPS = 4
@@ -126,13 +126,7 @@ class Bench:
         return p
 
     def stop(self) -> None:
-        for p in self.procs:
-            p.terminate()
-        for p in self.procs:
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(self.procs)
 
     def measure(self, mode: str, argvs: dict[str, list[str]], alive: str, n_alive: int, in_key: str,
                 out_key: str, seconds: float) -> Result:

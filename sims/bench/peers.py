@@ -32,6 +32,7 @@ from importlib.util import find_spec
 from pathlib import Path
 
 from sims.bench import live
+from sims.runtime import stop_processes
 
 SYSTEMS = ("cyclonedds", "dora")
 RELAYS = live.HOPS - 1
@@ -172,13 +173,7 @@ def cyclone(mode: str, rate_hz: float, seconds: float, port: int) -> live.Result
         del sink
         return live.Result(rate_hz, mode, latencies, sent, received, cpu)
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)
 
 
 # -- dora-rs -------------------------------------------------------------------------

@@ -21,7 +21,7 @@ import zenoh
 from sims import keys
 from sims.bench import live
 from sims.config import load_settings
-from sims.runtime import zenoh_config
+from sims.runtime import stop_processes, zenoh_config
 
 COUNTS = (1, 2, 4, 8)
 VIAS = ("router", "peers")
@@ -88,13 +88,7 @@ def run(n: int, via: str, rate_hz: float, seconds: float, port: int) -> dict:
                 received += rec
             del subs
     finally:
-        for p in procs.values():
-            p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs.values())
     router = next((c["cpu_pct"] for c in cpu if c["service"] == "router"), None)
     pipes = [c["cpu_pct"] for c in cpu if c["service"] != "router"]
     return {"pipelines": n, "via": via, "rate_hz": rate_hz, "latency_us": latencies,
