@@ -160,7 +160,7 @@ def read_frames(path: Path | str, dvrk: DvrkSettings | None = None) -> list[Kine
     """Frames from a JIGSAWS ``.txt`` file, a SIMS ``.kin`` recording, the kinematics
     channel of an MCAP recording (``sims record``, ``sims import``) or a ROS 2 bag of the
     dVRK's topics (a rosbag2 folder, or its .mcap or .db3 file; ``dvrk`` maps its topics)."""
-    from bridge_dvrk.rosbag import is_rosbag, read_bag
+    from sims.bridge_dvrk.rosbag import is_rosbag, read_bag
     from sims.recording import is_recording, read_kinematics  # only MCAP inputs need mcap
 
     path = Path(path)

@@ -36,7 +36,7 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
-from bridge_dvrk.ros import (
+from sims.bridge_dvrk.ros import (
     ADMIN_SPACE,
     Cdr,
     Distro,

@@ -4,8 +4,8 @@ A dVRK lab records with ``ros2 bag record``: a folder with ``metadata.yaml`` and
 storage (``.mcap``, the default since Iron; ``.db3`` in Humble), or a single storage
 file. :func:`read_bag` turns one into KinematicsFrames the way the live ROS sources do:
 the same ``dvrk`` settings map the topics (arms, console name), the same
-:class:`~bridge_dvrk.ros.DvrkReader` rules drop a sample (zero stamp = invalid, NaN,
-zero quaternion), the same :class:`~bridge_dvrk.assembler.FrameAssembler` builds the
+:class:`~sims.bridge_dvrk.ros.DvrkReader` rules drop a sample (zero stamp = invalid, NaN,
+zero quaternion), the same :class:`~sims.bridge_dvrk.assembler.FrameAssembler` builds the
 frames, with the bag's log time as the arrival time. Latched topics (clutch, following)
 recorded at the start of the bag give the state from there on.
 
@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bridge_dvrk.assembler import FrameAssembler
-from bridge_dvrk.ros import (
+from sims.bridge_dvrk.assembler import FrameAssembler
+from sims.bridge_dvrk.ros import (
     BOOL,
     JOINT_STATE,
     JOY,
@@ -136,7 +136,7 @@ def read_bag(path: Path | str, d: DvrkSettings | None = None) -> Bag:
         reader.close()
     if not bag.frames:
         raise InputError(f"{path}: no frame: no valid sample of every arm's pose ({dict(bag.dropped) or 'nothing dropped'})")
-    from bridge_dvrk.replay import nominal_rate_hz
+    from sims.bridge_dvrk.replay import nominal_rate_hz
 
     bag.rate_hz = nominal_rate_hz(bag.frames) or 0.0
     if bag.dropped:

@@ -20,8 +20,8 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from bridge_dvrk.replay import read_frames, restamp
-from bridge_dvrk.sim import SimSurgeon
+from sims.bridge_dvrk.replay import read_frames, restamp
+from sims.bridge_dvrk.sim import SimSurgeon
 from sims import keys
 from sims.codec import encode
 from sims.config import Settings
@@ -32,10 +32,10 @@ from sims.streams import new_source_id, with_source
 from sims.topology import SOURCES
 
 if TYPE_CHECKING:  # the ROS side (rosbags, scipy) loads only for the ROS sources
-    from bridge_dvrk.assembler import FrameAssembler
-    from bridge_dvrk.robot import RobotLink
-    from bridge_dvrk.ros import DvrkReader, Topic
-    from bridge_dvrk.scale_sink import ScaleSink
+    from sims.bridge_dvrk.assembler import FrameAssembler
+    from sims.bridge_dvrk.robot import RobotLink
+    from sims.bridge_dvrk.ros import DvrkReader, Topic
+    from sims.bridge_dvrk.scale_sink import ScaleSink
 
 log = logging.getLogger("sims.bridge")
 
@@ -170,7 +170,7 @@ class RosInputs:
         state.received[topic.name] += 1
         try:
             if self._reader is None or self._reader.cdr is not self.link.cdr:
-                from bridge_dvrk.ros import DvrkReader
+                from sims.bridge_dvrk.ros import DvrkReader
 
                 self._reader = DvrkReader(self.link.cdr, self.link.scheme)
             value, stamp_ns = self._reader.read(topic, key, payload)
@@ -221,10 +221,10 @@ class ResultsToRos:
 
 
 def _ros_main(settings: Settings, source: str, duration_s: float | None, composition: Composition | None = None) -> None:
-    from bridge_dvrk.assembler import FrameAssembler
-    from bridge_dvrk.robot import RobotLink, diagnose
-    from bridge_dvrk.ros import DvrkTopics
-    from bridge_dvrk.scale_sink import ScaleSink
+    from sims.bridge_dvrk.assembler import FrameAssembler
+    from sims.bridge_dvrk.robot import RobotLink, diagnose
+    from sims.bridge_dvrk.ros import DvrkTopics
+    from sims.bridge_dvrk.scale_sink import ScaleSink
 
     d = settings.dvrk
     topics = DvrkTopics.from_settings(d)

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge_dvrk.sim import SimSurgeon
-from services.feature_extractor.features import FeatureExtractor
-from services.trainer.fit import fit_model
+from sims.bridge_dvrk.sim import SimSurgeon
+from sims.services.feature_extractor.features import FeatureExtractor
+from sims.services.trainer.fit import fit_model
 
 DURATION_S = 120.0
 RATE_HZ = 60.0

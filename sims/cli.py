@@ -323,7 +323,7 @@ def dispatch(args: argparse.Namespace) -> int:
         from sims.supervisor import up
 
         if args.source == "replay" and args.input is not None:
-            from bridge_dvrk.replay import at_source_rate, read_frames
+            from sims.bridge_dvrk.replay import at_source_rate, read_frames
 
             # every service steps at the recording's own rate (a 30 Hz trial: 1/30 s), as offline
             settings = at_source_rate(settings, read_frames(args.input, settings.dvrk))
@@ -389,7 +389,7 @@ def dispatch(args: argparse.Namespace) -> int:
         print(f"{frames} frames, {n} rows -> {args.out}", file=sys.stderr)
         return 0
     if args.command == "sim":
-        from bridge_dvrk.replay import write_recording
+        from sims.bridge_dvrk.replay import write_recording
         from sims.offline import closed_loop_sim
 
         n = write_recording(args.out, closed_loop_sim(settings, args.duration), overwrite=args.force)

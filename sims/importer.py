@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from bridge_dvrk.replay import JIGSAWS_RATE_HZ, read_jigsaws
+from sims.bridge_dvrk.replay import JIGSAWS_RATE_HZ, read_jigsaws
 from sims import keys
 from sims.config import Settings
 from sims.errors import InputError
@@ -54,7 +54,7 @@ def import_jigsaws(files: list[Path], out_dir: Path, namespace: str, overwrite: 
 def import_rosbag2(bag_path: Path, out: Path, settings: Settings, overwrite: bool = False) -> Imported:
     """``sims import rosbag2 BAG --out FILE.mcap``: a ROS 2 bag of the dVRK's topics as a
     SIMS recording (the kinematics frames the bridge would build, at the bag's own times)."""
-    from bridge_dvrk.rosbag import read_bag
+    from sims.bridge_dvrk.rosbag import read_bag
 
     if out.exists() and not overwrite:
         raise InputError(refuse_overwrite(out))
@@ -74,7 +74,7 @@ def export_rosbag2(recording: Path, out: Path, settings: Settings, storage: str 
                    overwrite: bool = False) -> dict[str, int]:
     """``sims export FILE.mcap --ros2-bag OUT``: a SIMS recording as a ROS 2 bag (the
     kinematics on the dVRK's own topics, the MSF, labels and confidences on /sims/...)."""
-    from bridge_dvrk.rosbag import write_bag
+    from sims.bridge_dvrk.rosbag import write_bag
     from sims.messages import Intent, KinematicsFrame, Scale
     from sims.recording import RecordingReader
 

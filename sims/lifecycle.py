@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bridge_dvrk.replay import at_source_rate, read_frames
-from services.feature_extractor.features import FeatureExtractor
-from services.trainer.fit import accept, fit_model, refit
-from services.trainer.selection import SequenceBuffer
+from sims.bridge_dvrk.replay import at_source_rate, read_frames
+from sims.services.feature_extractor.features import FeatureExtractor
+from sims.services.trainer.fit import accept, fit_model, refit
+from sims.services.trainer.selection import SequenceBuffer
 from sims import keys, profiles
 from sims.config import Settings
 from sims.errors import ConfigError, InputError, ModelRejected, SimsError

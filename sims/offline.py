@@ -11,8 +11,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
-from services.feature_extractor.features import FeatureExtractor
-from services.msf_arbiter.ramp import MsfArbiter, RampParams
+from sims.services.feature_extractor.features import FeatureExtractor
+from sims.services.msf_arbiter.ramp import MsfArbiter, RampParams
 from sims.config import Settings
 from sims.errors import InputError
 from sims.estimators import IntentEstimator, create
@@ -95,7 +95,7 @@ def write_trace(path: Path | str, rows: Iterable[Row]) -> int:
 
 def closed_loop_sim(settings: Settings, duration_s: float) -> Iterator[KinematicsFrame]:
     """The simulated dVRK driven by the offline pipeline's own MSF (no Zenoh)."""
-    from bridge_dvrk.sim import SimSurgeon
+    from sims.bridge_dvrk.sim import SimSurgeon
 
     sim = SimSurgeon(seed=settings.seed, rate_hz=settings.rate_hz)
     pipeline = Pipeline(settings)
@@ -112,7 +112,7 @@ PROGRESS_MIN_FRAMES = 5000  # below this a run takes well under a second: no bar
 def run_file(settings: Settings, input_path: Path, out: Path, progress: bool = True) -> tuple[int, int]:
     """``sims offline``: a JIGSAWS file, a .kin or an MCAP recording to a trace CSV;
     returns (frames, rows). A progress bar on stderr for long inputs (on a terminal)."""
-    from bridge_dvrk.replay import at_source_rate, read_frames
+    from sims.bridge_dvrk.replay import at_source_rate, read_frames
 
     Pipeline(settings)  # a bad model fails before a long read
     frames = read_frames(input_path, settings.dvrk)

@@ -97,7 +97,7 @@ class BagFrames:
     NAMESPACE = "bag"
 
     def __init__(self, path: Path, settings: Settings) -> None:
-        from bridge_dvrk.rosbag import read_bag
+        from sims.bridge_dvrk.rosbag import read_bag
 
         self.bag = read_bag(path, settings.dvrk)
         self.topic = keys.kinematics(self.NAMESPACE)
@@ -114,7 +114,7 @@ class BagFrames:
 
 
 def _open(path: Path, settings: Settings) -> RecordingReader | BagFrames:
-    from bridge_dvrk.rosbag import is_rosbag
+    from sims.bridge_dvrk.rosbag import is_rosbag
 
     return BagFrames(Path(path), settings) if is_rosbag(path) else RecordingReader(path)
 

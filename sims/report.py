@@ -81,7 +81,7 @@ class Trace:
 
 
 def load_trace(path: Path, settings: Settings) -> Trace:
-    from bridge_dvrk.rosbag import is_rosbag
+    from sims.bridge_dvrk.rosbag import is_rosbag
 
     if is_rosbag(path):
         return _bag_trace(path, settings)
@@ -146,7 +146,7 @@ def _unlabelled(n: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], d
 def _run_offline(frames: list[KinematicsFrame], settings: Settings, scores: dict[str, np.ndarray],
                  labels: dict[str, np.ndarray], msf_arm: dict[str, np.ndarray], msf: np.ndarray) -> None:
     """Labels and MSF of a recording that has none: the offline pipeline, at the source's rate."""
-    from bridge_dvrk.replay import at_source_rate
+    from sims.bridge_dvrk.replay import at_source_rate
     from sims.offline import Pipeline
 
     pipeline = Pipeline(at_source_rate(settings, frames))
@@ -160,7 +160,7 @@ def _run_offline(frames: list[KinematicsFrame], settings: Settings, scores: dict
 
 def _bag_trace(path: Path, settings: Settings) -> Trace:
     """A ROS 2 bag of the dVRK's topics: its frames through the offline pipeline."""
-    from bridge_dvrk.rosbag import read_bag
+    from sims.bridge_dvrk.rosbag import read_bag
 
     bag = read_bag(path, settings.dvrk)
     frames, n = bag.frames, len(bag.frames)

@@ -58,19 +58,19 @@ class ServiceSpec:
 
 
 SERVICES: tuple[ServiceSpec, ...] = (
-    ServiceSpec("bridge", "bridge_dvrk.service:main", "the dVRK bridge: a source's frames out, the MSF to the robot", (
+    ServiceSpec("bridge", "sims.bridge_dvrk.service:main", "the dVRK bridge: a source's frames out, the MSF to the robot", (
         Arg("--source", "source", {"default": "sim", "choices": SOURCES}),
         Arg("--input", "input_path", {"type": Path, "help": "recording for --source replay (JIGSAWS .txt, .kin, .mcap or a ROS 2 bag)"}),
         Arg("--robot", "robot", {"metavar": "ENDPOINT", "help": ROBOT_HELP}, kwarg=False),
     ), per="source"),
-    ServiceSpec("feature-extractor", "services.feature_extractor.service:main", "one arm's features from the kinematics",
+    ServiceSpec("feature-extractor", "sims.services.feature_extractor.service:main", "one arm's features from the kinematics",
                 (Arg("--arm", "arm", {"required": True, "choices": ARM_CHOICES}),), per="arm"),
-    ServiceSpec("intent-estimator", "services.intent_estimator.service:main", "one arm's intent, one implementation", (
+    ServiceSpec("intent-estimator", "sims.services.intent_estimator.service:main", "one arm's intent, one implementation", (
         Arg("--arm", "arm", {"required": True, "choices": ARM_CHOICES}),
         Arg("--impl", "impl", {"default": "fcm", "help": "estimator implementation (fcm, speed, fixed, ...)"}),
     ), per="arm_impl"),
-    ServiceSpec("msf-arbiter", "services.msf_arbiter.service:main", "the MSF from both arms' intents"),
-    ServiceSpec("trainer", "services.trainer.service:main", "online refits, hot-swapped into the estimators",
+    ServiceSpec("msf-arbiter", "sims.services.msf_arbiter.service:main", "the MSF from both arms' intents"),
+    ServiceSpec("trainer", "sims.services.trainer.service:main", "online refits, hot-swapped into the estimators",
                 optional=True),
 )
 

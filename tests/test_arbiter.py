@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from services.msf_arbiter.ramp import COARSE, FINE, NEUTRAL, MsfArbiter, RampParams
+from sims.services.msf_arbiter.ramp import COARSE, FINE, NEUTRAL, MsfArbiter, RampParams
 
 MS = 1_000_000
 

@@ -15,7 +15,7 @@ import msgpack
 import pytest
 from mcap.reader import make_reader
 
-from bridge_dvrk.replay import read_frames, write_recording
+from sims.bridge_dvrk.replay import read_frames, write_recording
 from sims import cli, keys
 from sims.errors import InputError
 from sims.recording import RecordingReader, RecordingWriter

@@ -11,8 +11,8 @@ from collections import Counter
 import pytest
 import zenoh.ext
 
-from bridge_dvrk.assembler import FrameAssembler
-from bridge_dvrk.ros import (
+from sims.bridge_dvrk.assembler import FrameAssembler
+from sims.bridge_dvrk.ros import (
     FLOAT64,
     HUMBLE_TYPE_HASH,
     JOY,
@@ -29,7 +29,7 @@ from bridge_dvrk.ros import (
     pose,
     qos_keyexpr,
 )
-from bridge_dvrk.scale_sink import Decision, ScaleSink
+from sims.bridge_dvrk.scale_sink import Decision, ScaleSink
 from sims import keys
 from sims.codec import encode
 from sims.config import DvrkSettings, load_settings
@@ -322,7 +322,7 @@ def test_scale_sink_holds_until_following() -> None:
 
 
 def test_scale_rule_max_or_per_arm() -> None:
-    from bridge_dvrk.service import ScaleInput
+    from sims.bridge_dvrk.service import ScaleInput
 
     s = ScaleInput(load_settings())
     s.on_scale(Scale(header=Header(seq=1, stamp_ns=1), msf=0.35, msf_left=0.35, msf_right=0.9))
@@ -332,7 +332,7 @@ def test_scale_rule_max_or_per_arm() -> None:
 
 
 def test_a_scale_from_another_pipelines_frames_is_not_applied() -> None:
-    from bridge_dvrk.service import ScaleInput
+    from sims.bridge_dvrk.service import ScaleInput
 
     dropped: list[str] = []
     s = ScaleInput(load_settings(), "rmw_zenoh-pc-1-aa", dropped.append)
@@ -370,7 +370,7 @@ def test_ros_domain_id_from_the_environment(monkeypatch) -> None:  # noqa: ANN00
 
 
 def test_diagnose_says_what_the_bridge_waits_for() -> None:
-    from bridge_dvrk.robot import LinkState, diagnose
+    from sims.bridge_dvrk.robot import LinkState, diagnose
 
     s = LinkState(source="rmw_zenoh", endpoint="tcp/10.0.0.2:7447", mode="client", domain_id=0,
                   connect_error="TLS: unknown CA",
@@ -647,8 +647,8 @@ def test_ros2dds_frames_set_scale_and_wrong_type(bus, tmp_path) -> None:
 
 
 def test_gripper_joint_state_reaches_the_frame():
-    from bridge_dvrk.assembler import FrameAssembler
-    from bridge_dvrk.ros import JOINT_STATE, Cdr, DvrkTopics, gripper_angle
+    from sims.bridge_dvrk.assembler import FrameAssembler
+    from sims.bridge_dvrk.ros import JOINT_STATE, Cdr, DvrkTopics, gripper_angle
     from sims.config import DvrkSettings
 
     topics = DvrkTopics.from_settings(DvrkSettings())

@@ -14,8 +14,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from services.intent_estimator.estimators import FcmEstimator, FixedEstimator, SpeedThresholdEstimator
-from services.intent_estimator.fcm import fuse, memberships, memberships_batch
+from sims.services.intent_estimator.estimators import FcmEstimator, FixedEstimator, SpeedThresholdEstimator
+from sims.services.intent_estimator.fcm import fuse, memberships, memberships_batch
 from sims import estimators
 from sims.config import load_settings
 from sims.errors import ConfigError, InputError, ModelRejected

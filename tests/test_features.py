@@ -9,7 +9,7 @@ import math
 
 import pytest
 
-from services.feature_extractor.features import (
+from sims.services.feature_extractor.features import (
     FeatureExtractor,
     FeatureParams,
     alignment_feature,

@@ -57,7 +57,7 @@ SAME = ("--set", "stale_timeout_s=2.0")
 
 
 def _replay_matches_offline(bus, tmp_path, recording) -> None:  # noqa: ANN001
-    from bridge_dvrk.replay import nominal_rate_hz, read_frames
+    from sims.bridge_dvrk.replay import nominal_rate_hz, read_frames
 
     offline = tmp_path / "offline.csv"
     r = run_cli("offline", str(recording), "--out", str(offline), *SAME)  # at the recording's own rate

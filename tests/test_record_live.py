@@ -11,8 +11,8 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bridge_dvrk.replay import read_frames
-from bridge_dvrk.sim import SimSurgeon
+from sims.bridge_dvrk.replay import read_frames
+from sims.bridge_dvrk.sim import SimSurgeon
 from sims import keys
 from sims.codec import encode
 from sims.messages import Features, KinematicsFrame, Scale, Stats

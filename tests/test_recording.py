@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bridge_dvrk.replay import read_frames
+from sims.bridge_dvrk.replay import read_frames
 from sims import keys, metrics
 from sims.config import load_settings
 from sims.errors import InputError

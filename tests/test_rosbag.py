@@ -15,9 +15,9 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
-from bridge_dvrk.ros import INTENT_LAYOUT
-from bridge_dvrk.rosbag import is_rosbag, read_bag
-from bridge_dvrk.sim import SimSurgeon
+from sims.bridge_dvrk.ros import INTENT_LAYOUT
+from sims.bridge_dvrk.rosbag import is_rosbag, read_bag
+from sims.bridge_dvrk.sim import SimSurgeon
 from sims.config import DvrkSettings, load_settings
 from sims.errors import InputError
 from tests.conftest import jigsaws_files, needs_jigsaws, run_cli

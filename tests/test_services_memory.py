@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from pydantic import BaseModel
 
-from services.feature_extractor.service import ExtractorService
-from services.intent_estimator.service import EstimatorService
-from services.msf_arbiter.service import ArbiterService
-from services.trainer.service import TrainerService
+from sims.services.feature_extractor.service import ExtractorService
+from sims.services.intent_estimator.service import EstimatorService
+from sims.services.msf_arbiter.service import ArbiterService
+from sims.services.trainer.service import TrainerService
 from sims import keys
 from sims.bus import MemoryBus, Reply, intersects
 from sims.codec import decode, encode

@@ -9,8 +9,8 @@ from collections.abc import Iterable, Iterator
 import numpy as np
 import pytest
 
-from bridge_dvrk.sim import LEADER_HOME, WORKSPACE_RADIUS, SimSurgeon
-from services.feature_extractor.features import FeatureExtractor
+from sims.bridge_dvrk.sim import LEADER_HOME, WORKSPACE_RADIUS, SimSurgeon
+from sims.services.feature_extractor.features import FeatureExtractor
 from sims.messages import KinematicsFrame
 
 ARMS = ("left", "right")

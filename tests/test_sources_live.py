@@ -274,7 +274,7 @@ def test_a_model_with_weights_5_5_5_works_live_and_gives_the_offline_trace(bus, 
 def test_an_mcap_replayed_twice_by_sims_replay_gives_fresh_scales_both_times(bus, tmp_path) -> None:
     # `sims replay` republishes the recorded frames unchanged (their seqs, stamps and source
     # identity): the second time the arms have gone stale, so they start afresh
-    from bridge_dvrk.replay import read_recording
+    from sims.bridge_dvrk.replay import read_recording
     from sims.messages import Scale
     from sims.recording import RecordingWriter
 

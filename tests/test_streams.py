@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from services.feature_extractor.features import FeatureExtractor, FeatureParams
+from sims.services.feature_extractor.features import FeatureExtractor, FeatureParams
 from sims.config import load_settings
 from sims.messages import ArmKinematics, Header, KinematicsFrame, Side
 from sims.offline import Pipeline
@@ -15,7 +15,7 @@ from sims.offline import Pipeline
 # the repro tests at the end use only what existed before the rule, so that they can be
 # run against the code before it (they fail there); the rest imports the rule here
 try:
-    from services.feature_extractor.features import KINEMATICS_LIMIT
+    from sims.services.feature_extractor.features import KINEMATICS_LIMIT
     from sims.streams import (
         NEXT,
         OUT_OF_ORDER,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge_dvrk.service import SOURCES as BRIDGE_SOURCES
+from sims.bridge_dvrk.service import SOURCES as BRIDGE_SOURCES
 from sims import secure, topology
 from sims.cli import build_parser
 from sims.config import load_settings

@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from services.intent_estimator.estimators import FcmEstimator, FixedEstimator
+from sims.services.intent_estimator.estimators import FcmEstimator, FixedEstimator
 from sims.model import validate_model
-from services.intent_estimator.swap import Estimating
+from sims.services.intent_estimator.swap import Estimating
 from sims import profiles
-from services.trainer.fit import accept, fit_feature, fit_model, refit
-from services.trainer.selection import SequenceBuffer, qcd, select_sequences
+from sims.services.trainer.fit import accept, fit_feature, fit_model, refit
+from sims.services.trainer.selection import SequenceBuffer, qcd, select_sequences
 from sims.config import load_settings
 from sims.errors import ModelRejected
 from sims.messages import FcmModel, Header, ModelUpdate

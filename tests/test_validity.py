@@ -15,11 +15,11 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from services.feature_extractor.features import FeatureExtractor
-from services.intent_estimator.estimators import FcmEstimator
-from services.intent_estimator.fcm import fuse
-from services.intent_estimator.swap import Estimating
-from services.msf_arbiter.ramp import MsfArbiter, RampParams, to_scale
+from sims.services.feature_extractor.features import FeatureExtractor
+from sims.services.intent_estimator.estimators import FcmEstimator
+from sims.services.intent_estimator.fcm import fuse
+from sims.services.intent_estimator.swap import Estimating
+from sims.services.msf_arbiter.ramp import MsfArbiter, RampParams, to_scale
 from sims.codec import decode, encode
 from sims.config import load_settings
 from sims.errors import ConfigError, DecodeError, InputError, ModelRejected

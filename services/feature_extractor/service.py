@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 
-from services.feature_extractor.features import FeatureExtractor
+from sims.services.feature_extractor.features import FeatureExtractor
 from sims import keys
 from sims.config import Settings
 from sims.messages import Features, KinematicsFrame

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, model_validator
 
-from services.intent_estimator.fcm import fuse, memberships
+from sims.services.intent_estimator.fcm import fuse, memberships
 from sims import profiles
 from sims.errors import ConfigError, ModelRejected
 from sims.estimators import IntentEstimator, available, create, options  # noqa: F401  (the registry, as before)

@@ -15,7 +15,7 @@ import json
 import logging
 import math
 
-from services.intent_estimator.swap import Estimating
+from sims.services.intent_estimator.swap import Estimating
 from sims import keys
 from sims.bus import Reply
 from sims.codec import decode

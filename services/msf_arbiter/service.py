@@ -18,7 +18,7 @@ import json
 import logging
 import time
 
-from services.msf_arbiter.ramp import EstimatorChoice, MsfArbiter, Output, RampParams, to_scale
+from sims.services.msf_arbiter.ramp import EstimatorChoice, MsfArbiter, Output, RampParams, to_scale
 from sims import keys
 from sims.bus import Query
 from sims.config import Settings

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import skfuzzy
 
-from services.trainer.selection import select_sequences
+from sims.services.trainer.selection import select_sequences
 from sims.errors import ModelRejected
 from sims.model import FEATURES, FIT_M, FIT_WEIGHTS, FcmModel, fit_defaults, validate_model
 

@@ -19,8 +19,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from services.trainer.fit import refit
-from services.trainer.selection import ArmTrainer
+from sims.services.trainer.fit import refit
+from sims.services.trainer.selection import ArmTrainer
 from sims import keys, profiles
 from sims.bus import Query
 from sims.codec import encode

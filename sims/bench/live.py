@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from bridge_dvrk.sim import SimSurgeon
+from sims.bridge_dvrk.sim import SimSurgeon
 from sims import keys
 from sims.bench import relay
 from sims.codec import decode, encode

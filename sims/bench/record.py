@@ -26,7 +26,7 @@ from pathlib import Path
 
 import zenoh
 
-from bridge_dvrk.sim import SimSurgeon
+from sims.bridge_dvrk.sim import SimSurgeon
 from sims import keys
 from sims.codec import encode
 from sims.config import Settings, load_settings

@@ -11,10 +11,10 @@ import time
 
 import numpy as np
 
-from bridge_dvrk.sim import SimSurgeon
-from services.feature_extractor.features import FeatureExtractor
-from services.trainer.fit import fit_model, refit
-from services.trainer.selection import SequenceBuffer
+from sims.bridge_dvrk.sim import SimSurgeon
+from sims.services.feature_extractor.features import FeatureExtractor
+from sims.services.trainer.fit import fit_model, refit
+from sims.services.trainer.selection import SequenceBuffer
 from sims import keys
 from sims.codec import encode
 from sims.config import load_settings
@@ -51,8 +51,8 @@ def refit_times(data: np.ndarray, runs: int = 3) -> dict:
 REFIT_LOOP = """
 import time, numpy as np
 from sims.bench.trainer import ten_minutes_of_features
-from services.trainer.fit import fit_model
-from services.trainer.service import background_priority
+from sims.services.trainer.fit import fit_model
+from sims.services.trainer.service import background_priority
 background_priority()  # as the trainer's refit thread does
 data = ten_minutes_of_features()
 end = time.time() + {seconds}

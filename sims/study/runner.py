@@ -150,7 +150,7 @@ def run_trial(task: Task, participant: Participant, condition: Condition, config
     if given, every sample's (f1, f2, f3) of both arms is appended to it. ``live``: the
     pipeline is the live services over Zenoh (:mod:`sims.study.live`), not the pure
     classes."""
-    from services.feature_extractor.features import FeatureExtractor
+    from sims.services.feature_extractor.features import FeatureExtractor
 
     settings = condition.settings
     fixed = condition.fixed_msf
@@ -240,7 +240,7 @@ def _stepper(settings: Settings, model: FcmModel | None, live: bool, stack: Exit
 
         services = stack.enter_context(LiveServices(settings, model))
         return (lambda frame: (services.step(frame), {}, {})), services.msf
-    from services.intent_estimator.estimators import create
+    from sims.services.intent_estimator.estimators import create
     from sims.offline import Pipeline
 
     estimators = {a: create(settings.arbiter_estimator, settings, a) for a in ARMS}
@@ -287,7 +287,7 @@ def calibrate(person: Participant, settings: Settings, config: StudyConfig, task
     """As ``sims calibrate`` does on the robot: features of both arms over
     ``calibration_trials`` peg transfers at the nominal MSF, fitted and accepted by the
     trainer's rules (services/trainer/fit.py)."""
-    from services.trainer.fit import accept, fit_model
+    from sims.services.trainer.fit import accept, fit_model
 
     held = fixed_condition("calibration", settings, settings.msf_nominal)
     rows: list[tuple[float, float, float]] = []
