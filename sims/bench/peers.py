@@ -134,8 +134,21 @@ def cyclone_relays(domain: int, hops: list[str], stop: threading.Event) -> list:
 
 
 def cyclone(mode: str, rate_hz: float, seconds: float, port: int) -> live.Result:
-    """The chain on Cyclone DDS: this process the source and the sink, the relays as
-    processes (``processes``) or all in one (``in_process``)."""
+    """The chain on Cyclone DDS: the relays as processes (``processes``) or all in one
+    (``in_process``); this process the sink, the source a process of its own.
+
+    Why the source is not in this process (as it is for the zenoh floor): the binding's
+    ``write`` holds the interpreter lock while a reliable writer waits for acks (Cyclone
+    throttles a writer once its unacknowledged samples pass the write-history cache's
+    high-water mark), and the sink's listener needs that lock on Cyclone's receive
+    thread, which is the thread that would process those acks. Once the writer was
+    throttled the process deadlocked until the write timed out (py-spy: the main thread
+    in ``throttle_writer`` under ``ddspy_write``, the receive thread in the listener
+    waiting for the lock): at 1 kHz with the relays in one process that happened in
+    every run, after about 1,700 frames (as processes, so far, it did not). Apart, the
+    source's writes never block the sink's receive thread; the sink still stamps on
+    Cyclone's own thread. (That gives the Cyclone chain one interpreter lock fewer to
+    share than the zenoh floor's source and sink: if anything, a stricter peer.)"""
     domain = _domain(port)
     hops = [f"sims_bench_{port}_hop{i}" for i in range(live.HOPS)]
     DomainParticipant, Topic, DataReader, DataWriter, Listener, Blob, qos = _cyclone()
@@ -146,6 +159,10 @@ def cyclone(mode: str, rate_hz: float, seconds: float, port: int) -> live.Result
         argvs = {"cyclonedds relays, one process": [*argv, *hops]}
     env = {**os.environ, "CYCLONEDDS_URI": CYCLONE_URI}
     procs = [subprocess.Popen(a, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env) for a in argvs.values()]
+    pids = json.dumps({name: p.pid for name, p in zip(argvs, procs)})
+    source = subprocess.Popen([sys.executable, "-m", "sims.bench.peers", "cyclone-source", str(domain), hops[0],
+                               str(rate_hz), str(seconds), pids],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, text=True)
     try:
         dp = DomainParticipant(domain)
         got: list[tuple[int, bytes]] = []
@@ -157,23 +174,43 @@ def cyclone(mode: str, rate_hz: float, seconds: float, port: int) -> live.Result
                     got.append((time.time_ns(), bytes(s.data)))
             arrived.set()
 
-        writer = DataWriter(dp, Topic(dp, hops[0], Blob, qos=qos), qos=qos)
         sink = DataReader(dp, Topic(dp, hops[-1], Blob, qos=qos), qos=qos, listener=Listener(on_data_available=on_data))
-        end = time.monotonic() + 60
-        while not arrived.is_set():  # probes until one has gone all the way: every hop matched
-            if time.monotonic() > end:
-                raise RuntimeError("the Cyclone DDS relays did not come up")
-            writer.write(Blob(PROBE))
-            arrived.wait(0.1)
-        time.sleep(0.5)
-        sent, cpu = live.drive(lambda payload: writer.write(Blob(payload)), rate_hz, seconds,
-                               {name: p.pid for name, p in zip(argvs, procs)})
+        # the source probes until one has gone all the way (every hop matched), then runs
+        if not arrived.wait(60):
+            raise RuntimeError("the Cyclone DDS relays did not come up")
+        assert source.stdin is not None
+        source.stdin.write("go\n")
+        source.stdin.flush()
+        try:
+            out, _ = source.communicate(timeout=30 + 2 * (seconds + live.WARMUP_S))
+        except subprocess.TimeoutExpired as e:
+            raise RuntimeError("the Cyclone DDS source did not finish") from e
+        if source.returncode != 0:
+            raise RuntimeError(f"the Cyclone DDS source failed (exit {source.returncode}): {out.strip()[-300:]}")
+        ran = json.loads(out.strip().splitlines()[-1])
         time.sleep(0.5)
         latencies, received = live.collect(list(got), int(live.WARMUP_S * rate_hz))
         del sink
-        return live.Result(rate_hz, mode, latencies, sent, received, cpu)
+        return live.Result(rate_hz, mode, latencies, ran["sent"], received, ran["cpu"])
     finally:
-        stop_processes(procs)
+        stop_processes([source, *procs])
+
+
+def _cyclone_source(domain: int, topic: str, rate_hz: float, seconds: float, pids: dict[str, int]) -> None:
+    """The source of the Cyclone chain: probes every 0.1 s until told to go (a line on
+    stdin), then the frames (live.drive); prints what was sent and the relays' CPU."""
+    import select
+
+    DomainParticipant, Topic, _, DataWriter, _, Blob, qos = _cyclone()
+    dp = DomainParticipant(domain)
+    writer = DataWriter(dp, Topic(dp, topic, Blob, qos=qos), qos=qos)
+    while not select.select([sys.stdin], [], [], 0.1)[0]:
+        writer.write(Blob(PROBE))
+    sys.stdin.readline()
+    time.sleep(0.5)
+    sent, cpu = live.drive(lambda payload: writer.write(Blob(payload)), rate_hz, seconds, pids)
+    print(json.dumps({"sent": sent, "cpu": cpu}), flush=True)
+    time.sleep(0.5)  # the last frames acknowledged before the writer goes
 
 
 # -- dora-rs -------------------------------------------------------------------------
@@ -283,6 +320,8 @@ def main(argv: list[str]) -> None:
         keep = cyclone_relays(int(rest[0]), rest[1:], stop)
         stop.wait()
         del keep
+    elif role == "cyclone-source":
+        _cyclone_source(int(rest[0]), rest[1], float(rest[2]), float(rest[3]), json.loads(rest[4]))
     elif role == "dora-source":
         _dora_source(Path(rest[0]), float(rest[1]), float(rest[2]))
     elif role == "dora-relay":
