@@ -18,6 +18,8 @@ No frame exists until every pose has arrived once: there is nothing true to put 
 
 from __future__ import annotations
 
+from typing import cast
+
 from sims.messages import ARMS, Arm, ArmKinematics, Header, KinematicsFrame, Rot9, Side, Vec3
 
 SIDES = ("leader", "follower")
@@ -61,18 +63,22 @@ class FrameAssembler:
 
     def take(self, role: str, arm: Arm | None, side: str | None, value: object, now_s: float) -> bool:
         """One decoded robot sample by its topic's role (see bridge_dvrk.ros.Topic); False
-        for a role that is not kinematics (the scales), which the caller handles."""
+        for a role that is not kinematics (the scales), which the caller handles.
+
+        The role says what ``value`` is (bridge_dvrk.ros.read_message) and whether the
+        topic has an arm and a side; the casts below state that contract."""
+        a, sd = cast(Arm, arm), cast(str, side)
         if role == "pose":
-            position, rotation = value  # type: ignore[misc]
-            self.pose(arm, side, position, rotation, now_s)  # type: ignore[arg-type]
+            position, rotation = cast("tuple[Vec3, Rot9]", value)
+            self.pose(a, sd, position, rotation, now_s)
         elif role == "twist":
-            self.velocity(arm, side, value, now_s)  # type: ignore[arg-type]
+            self.velocity(a, sd, cast(Vec3, value), now_s)
         elif role == "gripper":
-            self.gripper(arm, value, now_s)  # type: ignore[arg-type]
+            self.gripper(a, cast(float, value), now_s)
         elif role == "following":
-            self.following(arm, value)  # type: ignore[arg-type]
+            self.following(a, cast(bool, value))
         elif role == "clutch":
-            self.clutch_pressed(value)  # type: ignore[arg-type]
+            self.clutch_pressed(cast(bool, value))
         else:
             return False
         return True
@@ -88,8 +94,8 @@ class FrameAssembler:
     def _side(self, arm: Arm, side: str, now_s: float) -> Side:
         position, rotation, _ = self._pose[(arm, side)]
         twist = self._velocity.get((arm, side))
-        fresh = twist is not None and now_s - twist[1] <= self.input_timeout_s
-        return Side(position=position, rotation=rotation, velocity=twist[0] if fresh else None)  # type: ignore[index]
+        velocity = twist[0] if twist is not None and now_s - twist[1] <= self.input_timeout_s else None
+        return Side(position=position, rotation=rotation, velocity=velocity)
 
     def _fresh_gripper(self, arm: Arm, now_s: float) -> float | None:
         g = self._gripper.get(arm)

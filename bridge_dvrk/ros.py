@@ -26,7 +26,7 @@ import hashlib
 import math
 import struct
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from rosbags.serde import SerdeError
@@ -36,6 +36,9 @@ from scipy.spatial.transform import Rotation
 from sims.config import DvrkSettings
 from sims.errors import DecodeError
 from sims.messages import Arm, Rot9, Vec3
+
+if TYPE_CHECKING:
+    from rosbags.typesys.store import Msgarg, MsgType
 
 POSE = "geometry_msgs/msg/PoseStamped"
 TWIST = "geometry_msgs/msg/TwistStamped"
@@ -106,10 +109,11 @@ class DvrkTopics:
 
     @classmethod
     def from_settings(cls, d: DvrkSettings) -> DvrkTopics:
-        pairs = {"left": (d.left_mtm, d.left_psm), "right": (d.right_mtm, d.right_psm)}
+        pairs: dict[Arm, tuple[str, str]] = {"left": (d.left_mtm, d.left_psm), "right": (d.right_mtm, d.right_psm)}
         inputs: list[Topic] = []
         for arm, (mtm, psm) in pairs.items():
-            for side, name in (("leader", mtm), ("follower", psm)):
+            sides: tuple[tuple[SideName, str], ...] = (("leader", mtm), ("follower", psm))
+            for side, name in sides:
                 inputs.append(Topic(d.topic("measured_cp", arm=name), POSE, "pose", arm, side))
                 inputs.append(Topic(d.topic("measured_cv", arm=name), TWIST, "twist", arm, side))
             inputs.append(Topic(d.topic("gripper_topic", arm=mtm), JOINT_STATE, "gripper", arm, "leader"))
@@ -178,7 +182,7 @@ class Cdr:
     def encode(self, message: object, ros_type: str) -> bytes:
         return bytes(self._store.serialize_cdr(message, ros_type, little_endian=True))
 
-    def message(self, ros_type: str, **fields: object) -> object:
+    def message(self, ros_type: str, **fields: Msgarg) -> MsgType:
         return self._store.types[ros_type](**fields)
 
     def float64(self, value: float) -> bytes:
@@ -321,8 +325,8 @@ class RmwZenoh:
         if got != dds_type_name(topic.type):
             raise DecodeError("type", f"{topic.name}: got {got}, expected {dds_type_name(topic.type)}")
         if hash_ != self.cdr.type_hash(topic.type):
-            raise DecodeError("type_hash", f"{topic.name}: type hash {hash_}, expected {self.cdr.type_hash(topic.type)} "
-                                           f"({self.cdr.distro})")
+            raise DecodeError("type_hash", f"{topic.name}: type hash {hash_}, "
+                                           f"expected {self.cdr.type_hash(topic.type)} ({self.cdr.distro})")
 
     def node_token(self, zid: str, node_id: int = 0) -> str:
         return f"{ADMIN_SPACE}/{self.domain_id}/{zid}/{node_id}/{node_id}/NN/%/%/{self.node_name}"

@@ -27,6 +27,7 @@ from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -47,6 +48,11 @@ from sims.bridge_dvrk.ros import (
 from sims.config import DvrkSettings
 from sims.errors import DecodeError, InputError
 from sims.messages import ARMS, LABELS, Intent, KinematicsFrame, Scale
+
+if TYPE_CHECKING:
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import Connection
+    from rosbags.typesys.store import MsgType, Typestore
 
 log = logging.getLogger("sims")
 
@@ -89,13 +95,13 @@ class Bag:
     has_clutch: bool = False
 
 
-def _typestore(d: DvrkSettings):  # noqa: ANN202
+def _typestore(d: DvrkSettings) -> Typestore:
     from rosbags.typesys import Stores, get_typestore
 
     return get_typestore(Stores.ROS2_HUMBLE if d.ros_distro == "humble" else Stores.ROS2_JAZZY)
 
 
-def _open(path: Path, d: DvrkSettings):  # noqa: ANN202
+def _open(path: Path, d: DvrkSettings) -> AnyReader:
     from rosbags.highlevel import AnyReader
 
     try:
@@ -135,7 +141,8 @@ def read_bag(path: Path | str, d: DvrkSettings | None = None) -> Bag:
     finally:
         reader.close()
     if not bag.frames:
-        raise InputError(f"{path}: no frame: no valid sample of every arm's pose ({dict(bag.dropped) or 'nothing dropped'})")
+        raise InputError(f"{path}: no frame: no valid sample of every arm's pose "
+                         f"({dict(bag.dropped) or 'nothing dropped'})")
     from sims.bridge_dvrk.replay import nominal_rate_hz
 
     bag.rate_hz = nominal_rate_hz(bag.frames) or 0.0
@@ -144,7 +151,8 @@ def read_bag(path: Path | str, d: DvrkSettings | None = None) -> Bag:
     return bag
 
 
-def _assemble(reader, conns, by_name: dict[str, Topic], d: DvrkSettings, bag: Bag) -> None:  # noqa: ANN001
+def _assemble(reader: AnyReader, conns: list[Connection], by_name: dict[str, Topic], d: DvrkSettings,
+              bag: Bag) -> None:
     assembler = FrameAssembler(d.input_timeout_s)
     reference = d.topic("measured_cp", arm=d.left_mtm)
     pending: int | None = None
@@ -205,15 +213,15 @@ def write_bag(out: Path, frames: Iterable[KinematicsFrame], scales: Iterable[Sca
     except Exception as exc:  # noqa: BLE001
         raise InputError(f"cannot write {out}: {exc}") from None
     with writer:
-        conns: dict[str, object] = {}
+        conns: dict[str, Connection] = {}
 
-        def put(topic: str, ros_type: str, msg: object, t_ns: int) -> None:
+        def put(topic: str, ros_type: str, msg: MsgType, t_ns: int) -> None:
             if topic not in conns:
                 conns[topic] = writer.add_connection(topic, ros_type, typestore=ts)
             writer.write(conns[topic], t_ns, ts.serialize_cdr(msg, ros_type))
             written[topic] += 1
 
-        def header(t_ns: int, frame_id: str) -> object:
+        def header(t_ns: int, frame_id: str) -> MsgType:
             return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
                 sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000), frame_id=frame_id)
 
@@ -232,8 +240,9 @@ def write_bag(out: Path, frames: Iterable[KinematicsFrame], scales: Iterable[Sca
                     put(names[(arm, side, "pose")], POSE, T[POSE](header=header(t, ""), pose=pose), t)
                     if s.velocity is not None:
                         v3 = T["geometry_msgs/msg/Vector3"]
-                        twist = T["geometry_msgs/msg/Twist"](linear=v3(x=s.velocity[0], y=s.velocity[1], z=s.velocity[2]),
-                                                             angular=v3(x=0.0, y=0.0, z=0.0))
+                        twist = T["geometry_msgs/msg/Twist"](
+                            linear=v3(x=s.velocity[0], y=s.velocity[1], z=s.velocity[2]),
+                            angular=v3(x=0.0, y=0.0, z=0.0))
                         put(names[(arm, side, "twist")], TWIST, T[TWIST](header=header(t, ""), twist=twist), t)
                 if k.gripper is not None:
                     put(names[(arm, "leader", "gripper")], JOINT_STATE, T[JOINT_STATE](
@@ -250,7 +259,7 @@ def write_bag(out: Path, frames: Iterable[KinematicsFrame], scales: Iterable[Sca
                                        buttons=np.array([1 if f.clutch else 0], dtype=np.int32)), t)
                 last[clutch] = f.clutch
         # SIMS's results, on the same topics and types the bridge publishes live
-        cdr = Cdr(distro)  # type: ignore[arg-type]
+        cdr = Cdr("humble" if distro == "humble" else "jazzy")
         results = {(t.role, t.arm): t for t in results_topics()}
 
         def put_raw(topic: Topic, data: bytes, t_ns: int) -> None:

@@ -63,10 +63,11 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import cast
 
 import numpy as np
 
-from sims.messages import ArmKinematics, Header, KinematicsFrame, Side
+from sims.messages import ArmKinematics, Header, KinematicsFrame, Phase, Rot9, Side, Vec3
 
 WORKSPACE_RADIUS = 0.12
 LEADER_HOME = ((-0.1, 0.0, 0.0), (0.1, 0.0, 0.0))
@@ -126,7 +127,7 @@ def _matmul(a: Vec, b: Vec) -> Vec:
 class _Arm:
     """One arm's state: current leader sub-movement, follower pose, tremor."""
 
-    __slots__ = ("home", "p0", "disp", "r0", "ra", "rb", "angle", "fpos", "last_lpos", "tremor")
+    __slots__ = ("angle", "disp", "fpos", "home", "last_lpos", "p0", "r0", "ra", "rb", "tremor")
 
     def __init__(self, home: Vec, rot: Vec, fpos: Vec, tremor: list[tuple[float, float, float]]) -> None:
         self.home = home
@@ -134,7 +135,7 @@ class _Arm:
         self.disp = [0.0, 0.0, 0.0]
         self.set_rotation(rot, [0.0, 0.0, 1.0], 0.0)
         self.fpos = list(fpos)
-        self.last_lpos: Vec | None = None
+        self.last_lpos: Vec3 | None = None
         self.tremor = tremor  # (amplitude, omega, phase) for axis 0,0,1,1,2,2
 
     def set_rotation(self, r0: Vec, axis: Vec, angle: float) -> None:
@@ -185,13 +186,13 @@ class SimSurgeon:
                 for _ in range(6)
             ]
             self._arms.append(_Arm(list(home), rot, list(fstart), tremor))
-        self._queue: deque[str] = deque()
+        self._queue: deque[Phase] = deque()
         self._next_voluntary_clutch = float(rng.uniform(*VOLUNTARY_CLUTCH_INTERVAL))
         self._kind = self._pop_phase()
         self._phase_end = float(rng.uniform(*PHASE_DURATION[self._kind]))
         self._new_phase = True
         self._dominant = int(rng.integers(2))
-        self._resume: tuple[str, float] | None = None
+        self._resume: tuple[Phase, float] | None = None
         self._t0 = 0.0
         self._t1 = 0.0
         self._plan(0.0)
@@ -199,7 +200,7 @@ class SimSurgeon:
     # -- public ------------------------------------------------------------------
 
     @property
-    def phase(self) -> str:
+    def phase(self) -> Phase:
         """Current ground-truth phase: "fine", "neutral", "coarse" or "clutch"."""
         return self._kind
 
@@ -225,12 +226,12 @@ class SimSurgeon:
         for arm in self._arms:
             p0, d, tr = arm.p0, arm.disp, arm.tremor
             lpos = (
-                p0[0] + d[0] * s + tr[0][0] * math.sin(tr[0][1] * t + tr[0][2]) + tr[1][0] * math.sin(tr[1][1] * t + tr[1][2]),
-                p0[1] + d[1] * s + tr[2][0] * math.sin(tr[2][1] * t + tr[2][2]) + tr[3][0] * math.sin(tr[3][1] * t + tr[3][2]),
-                p0[2] + d[2] * s + tr[4][0] * math.sin(tr[4][1] * t + tr[4][2]) + tr[5][0] * math.sin(tr[5][1] * t + tr[5][2]),
+                p0[0] + d[0] * s + tr[0][0] * math.sin(tr[0][1] * t + tr[0][2]) + tr[1][0] * math.sin(tr[1][1] * t + tr[1][2]),  # noqa: E501 - one axis a line
+                p0[1] + d[1] * s + tr[2][0] * math.sin(tr[2][1] * t + tr[2][2]) + tr[3][0] * math.sin(tr[3][1] * t + tr[3][2]),  # noqa: E501 - one axis a line
+                p0[2] + d[2] * s + tr[4][0] * math.sin(tr[4][1] * t + tr[4][2]) + tr[5][0] * math.sin(tr[5][1] * t + tr[5][2]),  # noqa: E501 - one axis a line
             )  # fmt: skip
             lvel = (d[0] * ds, d[1] * ds, d[2] * ds)
-            rot = tuple(arm.rotation(s))
+            rot = cast(Rot9, tuple(arm.rotation(s)))  # a 3x3 matrix, row-major: nine by construction
             last = arm.last_lpos
             fp = arm.fpos
             if last is not None and fmsf != 0.0:
@@ -260,17 +261,18 @@ class SimSurgeon:
 
     # -- planning ------------------------------------------------------------------
 
-    def _pop_phase(self) -> str:
+    def _pop_phase(self) -> Phase:
         if not self._queue:
             rng = self._rng
-            a, b = ("coarse", "fine") if rng.random() < 0.5 else ("fine", "coarse")
-            cycle = [a, "neutral", b, "neutral"]
+            pair: tuple[Phase, Phase] = ("coarse", "fine") if rng.random() < 0.5 else ("fine", "coarse")
+            a, b = pair
+            cycle: list[Phase] = [a, "neutral", b, "neutral"]
             if rng.random() < 0.3:
                 del cycle[1]
             self._queue.extend(cycle)
         return self._queue.popleft()
 
-    def _start_phase(self, kind: str, t0: float) -> None:
+    def _start_phase(self, kind: Phase, t0: float) -> None:
         self._kind = kind
         self._phase_end = t0 + float(self._rng.uniform(*PHASE_DURATION[kind]))
         self._new_phase = True
@@ -345,9 +347,8 @@ class SimSurgeon:
         hz = _dot(h, z)
         hp = [h[i] - hz * z[i] for i in range(3)]
         nhp = _norm(hp)
-        if homeward or ratio > 0.4:
-            if abs(hz) > 1e-9:
-                sign = 1.0 if hz > 0.0 else -1.0
+        if (homeward or ratio > 0.4) and abs(hz) > 1e-9:
+            sign = 1.0 if hz > 0.0 else -1.0
         if kind == "fine":
             return [sign * z[i] for i in range(3)]
         gz = _dot(rand_dir, z)

@@ -60,7 +60,7 @@ class ZenohSettings(BaseModel):
     )
 
     @model_validator(mode="after")
-    def _secure(self) -> "ZenohSettings":
+    def _secure(self) -> ZenohSettings:
         if self.secure is None:
             return self
         if not (self.secure / "ca.pem").is_file():
@@ -91,7 +91,7 @@ class TrainerSettings(BaseModel):
     seed: int = Field(default=0, ge=0)
 
     @model_validator(mode="after")
-    def _sizes(self) -> "TrainerSettings":
+    def _sizes(self) -> TrainerSettings:
         if self.max_points < self.min_points:
             raise ValueError(f"trainer.max_points ({self.max_points}) must be >= min_points ({self.min_points})")
         return self
@@ -221,7 +221,7 @@ class DvrkSettings(BaseModel):
         return v
 
     @model_validator(mode="after")
-    def _distinct(self) -> "DvrkSettings":
+    def _distinct(self) -> DvrkSettings:
         if self.left_mtm == self.right_mtm or self.left_psm == self.right_psm:
             raise ValueError("the left and right arms need different MTMs and PSMs")
         if self.scale_rule == "per_arm" and self.set_scale_target == "console":

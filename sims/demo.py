@@ -15,9 +15,9 @@ from typing import Any
 
 from sims import keys
 from sims.config import Settings
+from sims.errors import InputError, ServicesError
 from sims.messages import LABELS, Intent, KinematicsFrame, Scale, Stats
 from sims.runtime import Node, install_signal_handlers, percentile
-from sims.errors import InputError, ServicesError
 from sims.supervisor import Supervisor, check_endpoints, check_impls, check_namespace_free, child_env
 
 

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 from pydantic import BaseModel, ValidationError
 
 from sims.errors import ConfigError, validation_errors
-from sims.messages import Features, FcmModel, Intent
+from sims.messages import FcmModel, Features, Intent
 
 if TYPE_CHECKING:  # the settings validate their estimator sections through this module
     from sims.config import Settings

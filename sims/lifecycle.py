@@ -20,17 +20,17 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from sims.bridge_dvrk.replay import at_source_rate, read_frames
-from sims.services.feature_extractor.features import FeatureExtractor
-from sims.services.trainer.fit import accept, fit_model, refit
-from sims.services.trainer.selection import SequenceBuffer
 from sims import keys, profiles
+from sims.bridge_dvrk.replay import at_source_rate, read_frames
 from sims.config import Settings
 from sims.errors import ConfigError, InputError, ModelRejected, SimsError
 from sims.estimators import available
 from sims.messages import ARMS, Features
 from sims.model import fit_defaults
 from sims.runtime import Node, install_signal_handlers
+from sims.services.feature_extractor.features import FeatureExtractor
+from sims.services.trainer.fit import accept, fit_model, refit
+from sims.services.trainer.selection import SequenceBuffer
 from sims.supervisor import Supervisor
 
 

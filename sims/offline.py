@@ -11,12 +11,12 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
-from sims.services.feature_extractor.features import FeatureExtractor
-from sims.services.msf_arbiter.ramp import MsfArbiter, RampParams
 from sims.config import Settings
 from sims.errors import InputError
 from sims.estimators import IntentEstimator, create
 from sims.messages import ARMS, KinematicsFrame
+from sims.services.feature_extractor.features import FeatureExtractor
+from sims.services.msf_arbiter.ramp import MsfArbiter, RampParams
 
 COLUMNS = ("seq", "t", "arm", "f1", "f2", "f3", "u_fine", "u_neutral", "u_coarse", "label", "confidence", "msf_arm", "msf")
 
@@ -110,7 +110,7 @@ PROGRESS_MIN_FRAMES = 5000  # below this a run takes well under a second: no bar
 
 
 def run_file(settings: Settings, input_path: Path, out: Path, progress: bool = True) -> tuple[int, int]:
-    """``sims offline``: a JIGSAWS file, a .kin or an MCAP recording to a trace CSV;
+    """``sims offline``: a JIGSAWS file, an MCAP recording or a ROS 2 bag to a trace CSV;
     returns (frames, rows). A progress bar on stderr for long inputs (on a terminal)."""
     from sims.bridge_dvrk.replay import at_source_rate, read_frames
 

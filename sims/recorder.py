@@ -21,7 +21,7 @@ import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import sims
@@ -79,7 +79,7 @@ def record(settings: Settings, out: Path, key_patterns: list[str] | None = None,
     started = time.monotonic()
     metadata = {
         "keys": " ".join(patterns),
-        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "started": datetime.now(UTC).isoformat(timespec="seconds"),
         "host": socket.gethostname(),
         "sims_version": sims.__version__,
     }
@@ -124,7 +124,7 @@ def record(settings: Settings, out: Path, key_patterns: list[str] | None = None,
                 "received": str(summary.received),
                 "written": str(summary.written),
                 "undecodable": json.dumps(dict(summary.undecodable)),
-                "stopped": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "stopped": datetime.now(UTC).isoformat(timespec="seconds"),
             })
     summary.bytes = summary.path.stat().st_size
     return summary

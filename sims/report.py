@@ -218,7 +218,7 @@ def trial_metrics(tr: Trace) -> dict[str, Any]:
     return _clean({
         "start_stamp_ns": int(tr.stamp_ns[0]),
         "first_seq": int(tr.seq[0]),
-        "frames": int(len(t)),
+        "frames": len(t),
         "task_completion_time_s": metrics.completion_time(t),
         "clutch": clutch,
         "label_agreement": agreement(tr),

@@ -61,7 +61,7 @@ class SourceGate:
     ``announce`` is True for exactly the first refusal of each episode (an episode ends
     when a source is adopted), so a service logs one line, not one per message."""
 
-    __slots__ = ("stale_ns", "source", "seen_ns", "refused", "announce", "_announced")
+    __slots__ = ("_announced", "announce", "refused", "seen_ns", "source", "stale_ns")
 
     def __init__(self, stale_timeout_s: float) -> None:
         self.stale_ns = stale_timeout_s * 1e9
@@ -98,7 +98,7 @@ class StreamGate:
     the trainer's features of an arm): :meth:`check` returns NEXT, RESTART or the reason
     it refuses the message (one of REFUSED)."""
 
-    __slots__ = ("sources", "window", "seq", "seen_ns")
+    __slots__ = ("seen_ns", "seq", "sources", "window")
 
     def __init__(self, stale_timeout_s: float, window: int) -> None:
         self.sources = SourceGate(stale_timeout_s)

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from sims.config import Settings, load_settings
-from sims.runtime import free_port  # noqa: F401  (tests import it from here)
+from sims.runtime import free_port
 from sims.topology import instances
 
 REPO = Path(__file__).resolve().parent.parent
@@ -89,13 +89,13 @@ class Served:
 
     POLL_S = 0.05
 
-    def __init__(self, node) -> None:  # noqa: ANN001
+    def __init__(self, node) -> None:
         self.node = node
 
     def serve(self, seconds: float) -> None:
         self.node.serve_until(time.time_ns() + seconds * 1e9)
 
-    def wait_for(self, cond, timeout: float) -> bool:  # noqa: ANN001
+    def wait_for(self, cond, timeout: float) -> bool:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             if cond():
@@ -104,7 +104,7 @@ class Served:
         return cond()
 
 
-def wait_until(cond, timeout: float, step: float = 0.1) -> bool:  # noqa: ANN001
+def wait_until(cond, timeout: float, step: float = 0.1) -> bool:
     """Poll ``cond`` until it holds or ``timeout`` seconds pass; its last value."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:

@@ -14,7 +14,7 @@ from pydantic import BaseModel
 from sims.codec import encode
 
 
-def _mutate_value(rng: random.Random, v):  # noqa: ANN001, ANN202
+def _mutate_value(rng: random.Random, v):
     choice = rng.randrange(7)
     if choice == 0:
         return float("nan")
@@ -31,14 +31,14 @@ def _mutate_value(rng: random.Random, v):  # noqa: ANN001, ANN202
     return -(10 ** rng.randrange(1, 18))  # msgpack ints are 64-bit
 
 
-def _paths(obj, prefix=()):  # noqa: ANN001, ANN202
+def _paths(obj, prefix=()):
     if isinstance(obj, dict):
         for k, v in obj.items():
             yield prefix + (k,)
             yield from _paths(v, prefix + (k,))
 
 
-def _set(obj, path, value):  # noqa: ANN001, ANN202
+def _set(obj, path, value):
     for k in path[:-1]:
         obj = obj[k]
     obj[path[-1]] = value

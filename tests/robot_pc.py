@@ -99,7 +99,7 @@ def config(d: dict) -> zenoh.Config:
     return conf
 
 
-def _flatten(d: dict, prefix: str = ""):  # noqa: ANN202
+def _flatten(d: dict, prefix: str = ""):
     for k, v in d.items():
         path = f"{prefix}/{k}" if prefix else k
         if isinstance(v, dict) and k not in ("timeout_ms", "enabled", "target", "autoconnect"):
@@ -293,7 +293,7 @@ class Dvrk:
             time.sleep(max(0.0, start + k * PERIOD_S - time.monotonic()))
 
     # the set_scale subscriptions -------------------------------------------------------------------
-    def _set_scale_handler(self, topic: str):  # noqa: ANN202
+    def _set_scale_handler(self, topic: str):
         def on_sample(sample: zenoh.Sample) -> None:
             att = sample.attachment
             if att is None or len(att.to_bytes()) != 33:
@@ -319,7 +319,7 @@ class Dvrk:
 
         return on_sample
 
-    def _echo_handler(self, topic: str, ros_type: str):  # noqa: ANN202
+    def _echo_handler(self, topic: str, ros_type: str):
         def on_sample(sample: zenoh.Sample) -> None:
             att = sample.attachment
             if att is None or len(att.to_bytes()) != 33:

@@ -15,9 +15,11 @@ import msgpack
 import pytest
 from mcap.reader import make_reader
 
-from sims.bridge_dvrk.replay import read_frames, write_recording
 from sims import cli, keys
+from sims.bridge_dvrk.replay import read_frames
+from sims.codec import encode
 from sims.errors import InputError
+from sims.importer import read_kin
 from sims.recording import RecordingReader, RecordingWriter
 from sims.runtime import free_port
 from tests.conftest import run_cli
@@ -92,7 +94,7 @@ def toml_variants() -> dict[str, bytes]:
     }
 
 
-def outcome(argv: list[str], capsys, caplog) -> tuple[int, list[str]]:  # noqa: ANN001
+def outcome(argv: list[str], capsys, caplog) -> tuple[int, list[str]]:
     """Run the CLI in this process; its return code and every line it wrote to stderr
     (warnings on the ``sims`` logger included). An exception that escapes is a bug: it
     comes back as a line starting with "Traceback"."""
@@ -141,10 +143,10 @@ def assert_one_line(argv: list[str], rc: int, lines: list[str], may_succeed: boo
 
 
 @pytest.fixture
-def good(tmp_path):  # noqa: ANN001
+def good(tmp_path):
     frames = sim_frames(3.0)
-    kin = tmp_path / "good.kin"
-    write_recording(kin, frames)
+    kin = tmp_path / "good.kin"  # the retired format: what sims sim wrote before MCAP
+    kin.write_bytes(b"".join(encode(f) for f in frames))
     mcap = tmp_path / "good.mcap"
     write_session(mcap, frames, chunk_size=16 * 1024)
     txt = tmp_path / "good.txt"
@@ -181,6 +183,8 @@ def test_every_file_reading_command_answers_a_bad_file_with_one_line(tmp_path, g
         ]
         if name.endswith(".txt"):
             commands.append(["import", "jigsaws", str(path), "--out", str(out / f"import-{name}")])
+        if name.endswith(".kin"):  # every other command refuses a .kin in one line; this one reads it
+            commands.append(["import", "kin", str(path), "--out", str(out / f"import-{name}")])
         if name.endswith(".mcap"):
             commands.append(["replay", str(path), "--as-fast-as-possible", *bus])
             commands.append(["recover", str(path), str(out / f"recovered-{name}")])
@@ -188,7 +192,8 @@ def test_every_file_reading_command_answers_a_bad_file_with_one_line(tmp_path, g
             commands.append(["run", "bridge", "--source", "replay", "--input", str(path), *bus])
         for argv in commands:
             # train may find too little in what a cut file holds: an error is fine there too
-            check(argv, may_succeed=cut and argv[0] in ("offline", "report", "replay", "train", "recover"))
+            reads = ("import",) if name.endswith(".kin") else ("offline", "report", "replay", "train", "recover")
+            check(argv, may_succeed=cut and argv[0] in reads)
     for name, data in json_variants().items():
         path = bad / name
         path.write_bytes(data)
@@ -244,21 +249,39 @@ def test_report_on_one_frame(tmp_path, capsys, caplog) -> None:
     assert "one kinematics frame" in lines[0] or "frames" in lines[0], lines
 
 
-def test_a_truncated_kin_does_not_load_silently(tmp_path, caplog) -> None:
+def test_a_truncated_kin_does_not_import_silently(tmp_path, caplog) -> None:
     frames = sim_frames(2.0)
     kin = tmp_path / "r.kin"
-    write_recording(kin, frames)
+    kin.write_bytes(b"".join(encode(f) for f in frames))
     data = kin.read_bytes()
     cut = tmp_path / "cut.kin"
     cut.write_bytes(data[: len(data) // 2 + 7])
     with caplog.at_level(logging.WARNING, logger="sims"):
-        got = read_frames(cut)
+        got = read_kin(cut)
     assert 0 < len(got) < len(frames) and got == frames[: len(got)]
     assert [m for m in caplog.messages if f"truncated after {len(got)} frames" in m], caplog.messages
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="sims"):
-        assert read_frames(kin) == frames  # a whole file: no warning
+        assert read_kin(kin) == frames  # a whole file: no warning
     assert not caplog.messages
+
+
+def test_a_kin_is_refused_in_one_line_by_every_reader_and_imported_as_the_same_frames(tmp_path, capsys,
+                                                                                      caplog) -> None:
+    frames = sim_frames(2.0)
+    kin = tmp_path / "old.kin"
+    kin.write_bytes(b"".join(encode(f) for f in frames))
+    bus = ["--connect", f"tcp/127.0.0.1:{free_port()}", "--namespace", f"kin{os.getpid()}"]
+    for argv in (["offline", str(kin), "--out", str(tmp_path / "o.csv")], ["report", str(kin), "--out", str(tmp_path)],
+                 ["replay", str(kin), *bus], ["train", str(kin), "--user", "u"],
+                 ["run", "bridge", "--source", "replay", "--input", str(kin), *bus],
+                 ["sim", "--duration", "1", "--out", str(tmp_path / "new.kin")]):
+        rc, lines = outcome(argv, capsys, caplog)
+        assert_one_line(argv, rc, lines, may_succeed=False)
+        assert "retired" in lines[0] and ("sims import kin" in lines[0] or ".mcap" in lines[0]), lines
+    argv = ["import", "kin", str(kin), "--out", str(tmp_path / "imported")]
+    assert outcome(argv, capsys, caplog)[0] == 0
+    assert read_frames(tmp_path / "imported" / "old.mcap") == frames
 
 
 def test_a_corrupt_first_chunk_loses_only_that_chunk(tmp_path, caplog) -> None:
@@ -344,8 +367,8 @@ def test_recordings_are_never_overwritten_without_force(tmp_path, good, capsys, 
     assert target.read_bytes() == before
     assert outcome([*argv, "--force"], capsys, caplog)[0] == 0
     assert len(read_frames(target)) == 20
-    # sims sim's .kin and the writer itself
-    kin = tmp_path / "s.kin"
+    # sims sim's recording and the writer itself
+    kin = tmp_path / "s.mcap"
     kin.write_bytes(b"keep")
     argv = ["sim", "--duration", "0.5", "--out", str(kin)]
     rc, lines = outcome(argv, capsys, caplog)

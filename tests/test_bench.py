@@ -14,9 +14,9 @@ import zenoh
 
 from sims.bench import _peer_entry, compare, levers, live, peers, relay, scale
 from sims.codec import decode, encode
+from sims.config import load_settings
 from sims.errors import DecodeError
 from sims.messages import Header, KinematicsFrame
-from sims.config import load_settings
 from sims.runtime import free_port, zenoh_config
 
 
@@ -72,7 +72,7 @@ def test_floor_delivers_every_frame(topology: str) -> None:
 def test_pipeline_measurement_counts_every_scale() -> None:
     r = live.pipeline("in_process", 100.0, 1.0, free_port())
     assert r.sent == 100 and r.received == r.sent
-    assert 0 < min(r.latency_us) and max(r.latency_us) < 1e6
+    assert min(r.latency_us) > 0 and max(r.latency_us) < 1e6
 
 
 def test_subscriber_cost_measures_each_kind() -> None:
@@ -91,12 +91,12 @@ def test_subscriber_cost_measures_each_kind() -> None:
 def test_cyclone_chain_delivers_every_frame(mode: str) -> None:
     r = peers.run("cyclonedds", mode, 100.0, 1.0, free_port())
     assert r.sent == 100 and r.received == r.sent and len(r.latency_us) == r.sent
-    assert 0 < min(r.latency_us) and max(r.latency_us) < 1e6
+    assert min(r.latency_us) > 0 and max(r.latency_us) < 1e6
     assert len(r.cpu) == (peers.RELAYS if mode == "processes" else 1)
 
 
 @pytest.mark.skipif(peers.missing("dora") is not None, reason="dora-rs not installed")
-def test_dora_dataflow_delivers_every_frame(tmp_path) -> None:  # noqa: ANN001
+def test_dora_dataflow_delivers_every_frame(tmp_path) -> None:
     flow = json.loads(peers.dataflow(tmp_path, 100.0, 1.0).read_text())
     assert [n["id"] for n in flow["nodes"]] == ["source", "relay1", "relay2", "relay3", "sink"]
     assert all(i["queue_size"] == peers.DORA_QUEUE for n in flow["nodes"] for i in n.get("inputs", {}).values())

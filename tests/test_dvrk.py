@@ -11,6 +11,7 @@ from collections import Counter
 import pytest
 import zenoh.ext
 
+from sims import keys
 from sims.bridge_dvrk.assembler import FrameAssembler
 from sims.bridge_dvrk.ros import (
     FLOAT64,
@@ -30,7 +31,6 @@ from sims.bridge_dvrk.ros import (
     qos_keyexpr,
 )
 from sims.bridge_dvrk.scale_sink import Decision, ScaleSink
-from sims import keys
 from sims.codec import encode
 from sims.config import DvrkSettings, load_settings
 from sims.errors import ConfigError, DecodeError
@@ -53,7 +53,7 @@ DOC_LISTENER_SUB = (
 )
 
 
-def tool_z(rotation) -> tuple:  # noqa: ANN001
+def tool_z(rotation) -> tuple:
     return (rotation[2], rotation[5], rotation[8])
 
 
@@ -358,7 +358,7 @@ def test_distro_from_the_robots_keys() -> None:
     assert err.value.reason == "type_hash"
 
 
-def test_ros_domain_id_from_the_environment(monkeypatch) -> None:  # noqa: ANN001
+def test_ros_domain_id_from_the_environment(monkeypatch) -> None:
     monkeypatch.setenv("ROS_DOMAIN_ID", "42")
     assert load_settings().dvrk.domain_id == 42
     assert load_settings(dvrk={"domain_id": 3}).dvrk.domain_id == 3  # a setting wins
@@ -443,13 +443,13 @@ def _robot_tick(fake: FakeDvrk, clutch: bool = False) -> None:
     fake.clutch(clutch)
 
 
-def _robot(bus) -> list[str]:  # noqa: ANN001
+def _robot(bus) -> list[str]:
     """The fake dVRK is a peer on the test's loopback bus: the bridge's robot session
     joins it as a peer (robot_pc.py has the real robot PC, reached as a client)."""
     return ["--robot", bus.endpoint, "--set", "dvrk.zenoh_mode=peer"]
 
 
-def _config(tmp_path, **dvrk) -> str:  # noqa: ANN001
+def _config(tmp_path, **dvrk) -> str:
     lines = ["[dvrk]"] + [f"{k} = {v!r}".replace("'", '"') for k, v in dvrk.items()]
     path = tmp_path / "dvrk.toml"
     path.write_text("\n".join(lines) + "\n")

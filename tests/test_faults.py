@@ -50,11 +50,11 @@ class Timed(Watch):
         self.scale_times: list[float] = []
         super().__init__(node)
 
-    def _on_stats(self, s) -> None:  # noqa: ANN001
+    def _on_stats(self, s) -> None:
         self.first_seen.setdefault(s.service + "/" + s.instance, s.header.stamp_ns * 1e-9)
         super()._on_stats(s)
 
-    def _on_scale(self, s) -> None:  # noqa: ANN001
+    def _on_scale(self, s) -> None:
         self.scale_times.append(s.header.stamp_ns * 1e-9)
         super()._on_scale(s)
 

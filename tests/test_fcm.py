@@ -14,14 +14,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from sims.services.intent_estimator.estimators import FcmEstimator, FixedEstimator, SpeedThresholdEstimator
-from sims.services.intent_estimator.fcm import fuse, memberships, memberships_batch
 from sims import estimators
 from sims.config import load_settings
 from sims.errors import ConfigError, InputError, ModelRejected
 from sims.estimators import IntentEstimator
-from sims.messages import Features, FcmModel, Header, Intent
+from sims.messages import FcmModel, Features, Header, Intent
 from sims.model import load_model, validate_model
+from sims.services.intent_estimator.estimators import FcmEstimator, FixedEstimator, SpeedThresholdEstimator
+from sims.services.intent_estimator.fcm import fuse, memberships, memberships_batch
 
 C = (0.0, 0.5, 1.0)
 

@@ -9,6 +9,7 @@ import math
 
 import pytest
 
+from sims.messages import ArmKinematics, Features, Header, KinematicsFrame, Side
 from sims.services.feature_extractor.features import (
     FeatureExtractor,
     FeatureParams,
@@ -16,7 +17,6 @@ from sims.services.feature_extractor.features import (
     speed_feature,
     tool_axis,
 )
-from sims.messages import ArmKinematics, Features, Header, KinematicsFrame, Side
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)  # tool axis (0, 0, 1)
 # R = Rz(90) @ Rx(90) = [[0,0,1],[1,0,0],[0,1,0]] (row-major below):

@@ -31,13 +31,13 @@ from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 from websockets.sync.client import connect
 
-from sims.model import load_model
 from sims import keys
 from sims.codec import encode
 from sims.config import load_settings
 from sims.foxglove import layout
 from sims.foxglove.channels import FOXGLOVE_SCHEMAS, ViewChannels, foxglove_schema
 from sims.messages import ARMS, FcmModel, Features, Header, Intent, KinematicsFrame, ModelUpdate, Scale, Stats
+from sims.model import load_model
 from sims.offline import Pipeline, closed_loop_sim
 from sims.recording import RecordingWriter
 from sims.runtime import Node, free_port, instance_name
@@ -281,7 +281,7 @@ def test_bad_or_taken_port_is_one_line(bus) -> None:
 NS = "fox"
 
 
-def write_viewer_session(path, seconds: float = 3.0) -> tuple[list[KinematicsFrame], set[str]]:  # noqa: ANN001
+def write_viewer_session(path, seconds: float = 3.0) -> tuple[list[KinematicsFrame], set[str]]:
     """A session as the recorder writes it: every message through ViewChannels."""
     settings = load_settings(seed=2)
     frames = list(closed_loop_sim(settings, seconds))

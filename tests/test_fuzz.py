@@ -16,8 +16,8 @@ from sims.codec import decode, encode
 from sims.errors import DecodeError
 from sims.messages import (
     ArmKinematics,
-    Features,
     FcmModel,
+    Features,
     Header,
     Intent,
     KinematicsFrame,
@@ -107,7 +107,7 @@ def test_service_survives_100k_hostile_payloads(bus, service) -> None:
                 sent += 1
         assert sum(expected.values()) >= 0.9 * N
 
-        def stats():  # noqa: ANN202
+        def stats():
             return next((s for s in watch.stats.values() if s.service == service), None)
 
         assert watch.wait_for(lambda: stats() is not None and stats().received >= sent, 120), (stats(), sent)

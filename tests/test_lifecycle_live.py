@@ -109,7 +109,7 @@ def test_calibrate_then_train_build_a_profile(bus, tmp_path) -> None:
     m = load_model(first)
     assert m.version == 1 and m.provenance["kind"] == "calibration" and m.provenance["msf"] == pytest.approx(0.3)
 
-    rec = tmp_path / "session.kin"
+    rec = tmp_path / "session.mcap"
     assert run_cli("sim", "--duration", "40", "--seed", "9", "--out", str(rec)).returncode == 0
     r = run_cli("train", str(rec), "--user", "bob", *profiles)
     assert r.returncode == 0, r.stderr

@@ -45,7 +45,7 @@ class Watch(Served):
         return {s.service for s in self.stats.values()}
 
 
-def read_trace(path) -> dict[int, float]:  # noqa: ANN001
+def read_trace(path) -> dict[int, float]:
     with open(path) as f:
         return {int(r["seq"]): float(r["msf"]) for r in csv.DictReader(f)}
 
@@ -56,7 +56,7 @@ def read_trace(path) -> dict[int, float]:  # noqa: ANN001
 SAME = ("--set", "stale_timeout_s=2.0")
 
 
-def _replay_matches_offline(bus, tmp_path, recording) -> None:  # noqa: ANN001
+def _replay_matches_offline(bus, tmp_path, recording) -> None:
     from sims.bridge_dvrk.replay import nominal_rate_hz, read_frames
 
     offline = tmp_path / "offline.csv"
@@ -84,7 +84,7 @@ def _replay_matches_offline(bus, tmp_path, recording) -> None:  # noqa: ANN001
 
 
 def test_replayed_sim_run_live_equals_offline(bus, tmp_path) -> None:
-    recording = tmp_path / "run.kin"
+    recording = tmp_path / "run.mcap"
     r = run_cli("sim", "--duration", "8", "--seed", "3", "--out", str(recording))
     assert r.returncode == 0, r.stderr
     _replay_matches_offline(bus, tmp_path, recording)
@@ -271,7 +271,7 @@ def test_up_restarts_a_crashed_service_and_stops_cleanly(bus) -> None:
 
 
 def test_in_process_composition_gives_the_same_trace(bus, tmp_path) -> None:
-    recording = tmp_path / "run.kin"
+    recording = tmp_path / "run.mcap"
     assert run_cli("sim", "--duration", "6", "--seed", "5", "--out", str(recording)).returncode == 0
     offline = tmp_path / "offline.csv"
     assert run_cli("offline", str(recording), "--out", str(offline), *SAME).returncode == 0

@@ -14,8 +14,8 @@ from sims.config import Settings, load_settings
 from sims.errors import ConfigError, DecodeError, SimsError
 from sims.messages import (
     ArmKinematics,
-    Features,
     FcmModel,
+    Features,
     Header,
     Intent,
     KinematicsFrame,

@@ -11,9 +11,9 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
+from sims import keys
 from sims.bridge_dvrk.replay import read_frames
 from sims.bridge_dvrk.sim import SimSurgeon
-from sims import keys
 from sims.codec import encode
 from sims.messages import Features, KinematicsFrame, Scale, Stats
 from sims.recording import RecordingReader, RecordingWriter
@@ -28,7 +28,7 @@ RATE_HZ = 1000
 SECONDS = 10
 
 
-def stop(proc, timeout: float = 15.0) -> int:  # noqa: ANN001
+def stop(proc, timeout: float = 15.0) -> int:
     proc.send_signal(signal.SIGTERM)
     return proc.wait(timeout=timeout)
 
@@ -106,7 +106,7 @@ def test_replayed_recording_through_the_live_pipeline_reproduces_the_recorded_ms
     """Record a live run (pipeline A driven by ``sims replay`` of a simulated session),
     then replay the recording's kinematics into a fresh pipeline B: the same MSF, seq by
     seq; the frames arrive with the recorded timing and unchanged."""
-    kin = tmp_path / "run.kin"
+    kin = tmp_path / "run.mcap"
     r = run_cli("sim", "--duration", "5", "--seed", "7", "--out", str(kin))
     assert r.returncode == 0, r.stderr
     source = tmp_path / "sim.mcap"

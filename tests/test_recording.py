@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from sims.bridge_dvrk.replay import read_frames
 from sims import keys, metrics
+from sims.bridge_dvrk.replay import read_frames
 from sims.config import load_settings
 from sims.errors import InputError
 from sims.messages import ARMS, Features, Header, Intent, KinematicsFrame, ModelUpdate, Scale, Stats
@@ -29,7 +29,7 @@ def sim_frames(seconds: float = 4.0, seed: int = 1) -> list[KinematicsFrame]:
     return list(closed_loop_sim(load_settings(seed=seed), seconds))
 
 
-def write_session(path, frames, chunk_size: int = 1 << 20):  # noqa: ANN001
+def write_session(path, frames, chunk_size: int = 1 << 20):
     """What a live session records: kinematics, features, intents, scales (from the
     offline pipeline, which the live one equals), log time 1 ms after the stamp."""
     pipeline = Pipeline(load_settings())
@@ -75,7 +75,7 @@ def test_schemas_are_plain_and_every_message_validates(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("model", [KinematicsFrame, Features, Intent, Scale, Stats, ModelUpdate])
-def test_every_message_type_has_a_viewer_schema(model) -> None:  # noqa: ANN001
+def test_every_message_type_has_a_viewer_schema(model) -> None:
     check_structure(json_schema(model))
 
 
@@ -171,7 +171,7 @@ def test_path_length_of_a_line_and_an_arc() -> None:
 
 
 @pytest.mark.parametrize("even", [True, False])
-def test_mean_squared_jerk_is_exact_for_a_cubic(even) -> None:  # noqa: ANN001
+def test_mean_squared_jerk_is_exact_for_a_cubic(even) -> None:
     rng = np.random.default_rng(0)
     t = np.linspace(0, 2, 121) if even else np.sort(rng.uniform(0, 2, 121))
     a = np.array([0.3, -0.2, 0.6])  # constant jerk (m/s^3)

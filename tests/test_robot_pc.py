@@ -129,7 +129,7 @@ def hosts(tmp_path):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
-def _until(cond, timeout: float) -> bool:  # noqa: ANN001
+def _until(cond, timeout: float) -> bool:
     return wait_until(cond, timeout, step=0.2)
 
 

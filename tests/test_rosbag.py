@@ -53,7 +53,7 @@ class BagOf:
         return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
             sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id="")
 
-    def arm(self, name: str, t_ns: int, position, rotation, velocity, stamp_ns: int | None = None) -> None:  # noqa: ANN001
+    def arm(self, name: str, t_ns: int, position, rotation, velocity, stamp_ns: int | None = None) -> None:
         T, h = self.T, self.header(t_ns if stamp_ns is None else stamp_ns)
         x, y, z, w = Rotation.from_matrix(np.reshape(rotation, (3, 3))).as_quat()
         pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=position[0], y=position[1], z=position[2]),

@@ -14,10 +14,6 @@ import numpy as np
 import pytest
 from pydantic import BaseModel
 
-from sims.services.feature_extractor.service import ExtractorService
-from sims.services.intent_estimator.service import EstimatorService
-from sims.services.msf_arbiter.service import ArbiterService
-from sims.services.trainer.service import TrainerService
 from sims import keys
 from sims.bus import MemoryBus, Reply, intersects
 from sims.codec import decode, encode
@@ -29,6 +25,10 @@ from sims.offline import Pipeline, closed_loop_sim
 from sims.profiles import save as save_profile
 from sims.runtime import Node
 from sims.service import Service, attach, node_for
+from sims.services.feature_extractor.service import ExtractorService
+from sims.services.intent_estimator.service import EstimatorService
+from sims.services.msf_arbiter.service import ArbiterService
+from sims.services.trainer.service import TrainerService
 from sims.topology import instances
 
 NS = "mem"

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from sims.bridge_dvrk.sim import LEADER_HOME, WORKSPACE_RADIUS, SimSurgeon
-from sims.services.feature_extractor.features import FeatureExtractor
 from sims.messages import KinematicsFrame
+from sims.services.feature_extractor.features import FeatureExtractor
 
 ARMS = ("left", "right")
 

@@ -29,7 +29,7 @@ def _fresh_after(watch: Timed, t0: float) -> float | None:
     return next((t for t, s in zip(watch.scale_times, watch.scales) if not s.failsafe and t > t0), None)
 
 
-def _stat(watch: Watch, service: str):  # noqa: ANN202
+def _stat(watch: Watch, service: str):
     return next((s for s in watch.stats.values() if s.service == service), None)
 
 
@@ -66,7 +66,7 @@ def test_a_restarted_bridge_is_back_to_fresh_scales_within_2s(bus) -> None:
 def test_the_same_recording_replayed_twice_gives_fresh_scales_both_times(bus, tmp_path) -> None:
     # before: the second replay's seqs (0, 1, ...) were not after the first's last one:
     # 0 fresh scales the second time
-    recording = tmp_path / "run.kin"
+    recording = tmp_path / "run.mcap"
     r = run_cli("sim", "--duration", "2", "--seed", "5", "--out", str(recording))
     assert r.returncode == 0, r.stderr
     n = 2 * 60
@@ -194,7 +194,7 @@ def test_the_trainer_takes_features_from_one_source_and_answers_the_model_after_
         # the model after a version: the shipped model is v1; after 0 is v1, after 1 none yet
         key = keys.model(node.ns, "left")
 
-        def ask(payload: str | None):  # noqa: ANN202
+        def ask(payload: str | None):
             for _ in range(10):
                 replies = list(node.session.get(key, payload=payload, timeout=1.0))
                 if replies:
@@ -213,8 +213,8 @@ def test_the_trainer_takes_features_from_one_source_and_answers_the_model_after_
 def test_a_late_estimator_catches_up_one_version_at_a_time(bus) -> None:
     import json
 
-    from sims.model import load_model
     from sims.messages import ModelUpdate
+    from sims.model import load_model
 
     shipped = load_model()
     with Node(bus.settings(), "test", "watch") as node:
@@ -222,7 +222,7 @@ def test_a_late_estimator_catches_up_one_version_at_a_time(bus) -> None:
         key = keys.model(node.ns, "left")
         asked: list[int] = []
 
-        def serve(query) -> None:  # noqa: ANN001  a trainer that has refitted up to v4
+        def serve(query) -> None:
             after = json.loads(query.payload.to_bytes())["after"] if query.payload is not None else 3
             asked.append(after)
             if after >= 4:
@@ -251,7 +251,7 @@ def test_a_model_with_weights_5_5_5_works_live_and_gives_the_offline_trace(bus, 
 
     model = tmp_path / "five.json"
     model.write_text(load_model().model_copy(update={"weights": (5.0, 5.0, 5.0)}).model_dump_json())
-    recording = tmp_path / "run.kin"
+    recording = tmp_path / "run.mcap"
     assert run_cli("sim", "--duration", "3", "--seed", "5", "--out", str(recording)).returncode == 0  # a coarse phase
     offline = tmp_path / "offline.csv"
     r = run_cli("offline", str(recording), "--out", str(offline), "--model", str(model), *SAME)
@@ -274,13 +274,13 @@ def test_a_model_with_weights_5_5_5_works_live_and_gives_the_offline_trace(bus, 
 def test_an_mcap_replayed_twice_by_sims_replay_gives_fresh_scales_both_times(bus, tmp_path) -> None:
     # `sims replay` republishes the recorded frames unchanged (their seqs, stamps and source
     # identity): the second time the arms have gone stale, so they start afresh
-    from sims.bridge_dvrk.replay import read_recording
+    from sims.bridge_dvrk.replay import read_frames
     from sims.messages import Scale
     from sims.recording import RecordingWriter
 
-    kin = tmp_path / "run.kin"
+    kin = tmp_path / "run-sim.mcap"
     assert run_cli("sim", "--duration", "2", "--seed", "5", "--out", str(kin)).returncode == 0
-    frames = read_recording(kin)
+    frames = read_frames(kin)
     mcap = tmp_path / "run.mcap"
     with RecordingWriter(mcap, "recorded") as writer:
         for f in frames:
@@ -341,8 +341,8 @@ def test_an_intent_naming_the_other_arm_than_its_key_is_refused(bus) -> None:
 def test_a_model_at_version_1e9_is_refused_and_the_next_version_still_taken(bus) -> None:
     # before: a model published with version 1e9 was taken (its centres pinned the label)
     # and every later refit (version 2, 3, ...) was refused as not newer
-    from sims.model import load_model
     from sims.messages import Features, ModelUpdate
+    from sims.model import load_model
 
     shipped = load_model()  # version 1
     pinning = {"f1": (0.0, 0.001, 0.002), "f2": (0.0, 0.001, 0.002), "f3": (0.0, 0.001, 0.002)}  # a spoofed fit
@@ -355,7 +355,7 @@ def test_a_model_at_version_1e9_is_refused_and_the_next_version_still_taken(bus)
         models = node.publisher(keys.model(node.ns, "left"))
         features = node.publisher(keys.features(node.ns, "left"))
 
-        def model(version: int, centers) -> bytes:  # noqa: ANN001
+        def model(version: int, centers) -> bytes:
             m = shipped.model_copy(update={"version": version, "centers": centers})
             return encode(ModelUpdate(header=Header(seq=version, stamp_ns=1), arm="left", model=m))
 

@@ -7,10 +7,10 @@ import math
 
 import pytest
 
-from sims.services.feature_extractor.features import FeatureExtractor, FeatureParams
 from sims.config import load_settings
 from sims.messages import ArmKinematics, Header, KinematicsFrame, Side
 from sims.offline import Pipeline
+from sims.services.feature_extractor.features import FeatureExtractor, FeatureParams
 
 # the repro tests at the end use only what existed before the rule, so that they can be
 # run against the code before it (they fail there); the rest imports the rule here
@@ -93,7 +93,7 @@ def _frame(seq, t_s, lv=(0.1, 0.0, 0.0), rv=(0.0, 0.0, 0.0), source=None) -> Kin
     )
 
 
-def _extract(ex: FeatureExtractor, frame: KinematicsFrame):  # noqa: ANN202
+def _extract(ex: FeatureExtractor, frame: KinematicsFrame):
     refused = ex.admit(frame, frame.header.stamp_ns)
     return refused if refused is not None else ex.update(frame)
 

@@ -17,7 +17,7 @@ from sims.study import analysis, runner, sweep
 from sims.study import table as study_table
 from sims.study.config import load_study_config
 from sims.study.operator import Operator, _Hand
-from sims.study.tasks import Corridor, CollisionMonitor, Cylinder, Goal, Step, Task, build_task
+from sims.study.tasks import CollisionMonitor, Corridor, Cylinder, Goal, Step, Task, build_task
 from sims.study.teleop import Teleop, shaft_rotation
 
 TASKS = ("peg_transfer", "knot_tying", "suturing")
@@ -220,7 +220,7 @@ def test_cli_bad_condition_is_a_one_line_error(tmp_path: Path, capsys) -> None:
 # -- the SIMS condition on the live services (sims study --live) ----------------------------
 
 
-def _bus_settings(**overrides):  # noqa: ANN003, ANN202
+def _bus_settings(**overrides):
     from sims.runtime import free_port
 
     port = free_port()  # a port of its own: no other test's services can answer
@@ -271,9 +271,8 @@ def test_live_services_that_do_not_come_up_are_one_clear_error(config) -> None:
 
     # an estimator that does not exist: the composition stops, and says why
     settings = _bus_settings(arbiter_estimator="no-such-estimator")
-    with pytest.raises((ServicesError, ConfigError)) as info:
-        with LiveServices(settings, timeout_s=5.0):
-            pass
+    with pytest.raises((ServicesError, ConfigError)) as info, LiveServices(settings, timeout_s=5.0):
+        pass
     assert "no-such-estimator" in str(info.value) and "\n" not in str(info.value)
 
 

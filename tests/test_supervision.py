@@ -94,7 +94,7 @@ def test_a_service_that_exits_cleanly_is_restarted_and_it_is_said(bus) -> None:
 
 
 def test_a_replay_bridge_that_reaches_the_end_is_not_replayed_again(bus, tmp_path) -> None:
-    kin = tmp_path / "short.kin"
+    kin = tmp_path / "short.mcap"
     assert run_cli("sim", "--duration", "1", "--out", str(kin)).returncode == 0
     r = run_cli("up", "--no-trainer", "--duration", "9", "--source", "replay", "--input", str(kin), *bus.args,
                 timeout=60)

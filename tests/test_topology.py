@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from sims.bridge_dvrk.service import SOURCES as BRIDGE_SOURCES
 from sims import secure, topology
+from sims.bridge_dvrk.service import SOURCES as BRIDGE_SOURCES
 from sims.cli import build_parser
 from sims.config import load_settings
 from sims.supervisor import in_process_services, service_commands

@@ -7,15 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from sims.services.intent_estimator.estimators import FcmEstimator, FixedEstimator
-from sims.model import validate_model
-from sims.services.intent_estimator.swap import Estimating
 from sims import profiles
-from sims.services.trainer.fit import accept, fit_feature, fit_model, refit
-from sims.services.trainer.selection import SequenceBuffer, qcd, select_sequences
 from sims.config import load_settings
 from sims.errors import ModelRejected
 from sims.messages import FcmModel, Header, ModelUpdate
+from sims.model import validate_model
+from sims.services.intent_estimator.estimators import FcmEstimator, FixedEstimator
+from sims.services.intent_estimator.swap import Estimating
+from sims.services.trainer.fit import accept, fit_feature, fit_model, refit
+from sims.services.trainer.selection import SequenceBuffer, qcd, select_sequences
 
 
 def model(version=1, f1=(0.1, 0.4, 0.8), **kw) -> FcmModel:
@@ -155,9 +155,10 @@ def test_bad_models_are_rejected_everywhere(f1, why):
     assert state.offer(bad) is False
     assert state.rejected == 1 and state.estimator.model_version == 1
     # 4. on the wire: the codec refuses it before anyone sees it
+    import msgpack
+
     from sims.codec import decode
     from sims.errors import DecodeError
-    import msgpack
 
     payload = msgpack.packb({"header": {"seq": 9, "stamp_ns": 1, "schema_version": 1}, "arm": "left",
                              "model": {**data, "provenance": {}}})

@@ -15,11 +15,6 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from sims.services.feature_extractor.features import FeatureExtractor
-from sims.services.intent_estimator.estimators import FcmEstimator
-from sims.services.intent_estimator.fcm import fuse
-from sims.services.intent_estimator.swap import Estimating
-from sims.services.msf_arbiter.ramp import MsfArbiter, RampParams, to_scale
 from sims.codec import decode, encode
 from sims.config import load_settings
 from sims.errors import ConfigError, DecodeError, InputError, ModelRejected
@@ -27,6 +22,11 @@ from sims.estimators import IntentEstimator, estimate_problem
 from sims.messages import ARMS, ArmKinematics, Features, Header, Intent, KinematicsFrame, ModelUpdate, Scale, Side
 from sims.model import load_model, validate_model
 from sims.offline import Pipeline
+from sims.services.feature_extractor.features import FeatureExtractor
+from sims.services.intent_estimator.estimators import FcmEstimator
+from sims.services.intent_estimator.fcm import fuse
+from sims.services.intent_estimator.swap import Estimating
+from sims.services.msf_arbiter.ramp import MsfArbiter, RampParams, to_scale
 from tests.conftest import run_cli
 
 CENTERS = {"f1": [0.0, 0.5, 1.0], "f2": [0.1, 0.5, 0.9], "f3": [0.0, 0.3, 0.6]}
@@ -150,7 +150,7 @@ class _Broken(IntentEstimator):
 
     name = "broken"
 
-    def estimate(self, f1, f2, f3):  # noqa: ANN001, ANN201
+    def estimate(self, f1, f2, f3):
         return ((0.0, 0.0, 1.0), 2, 1.5) if f1 > 0.5 else ((0.0, 1.0, 0.0), 1, 1.0)
 
 
@@ -204,7 +204,7 @@ def _frame(seq: int, lv, rv=(0.01, 0.0, 0.0), t_s: float | None = None, source: 
                            right=ArmKinematics(leader=_side(rv), follower=_side(rv)))
 
 
-def live_trace(settings, model, frames) -> dict[int, float]:  # noqa: ANN001
+def live_trace(settings, model, frames) -> dict[int, float]:
     """Each service's handling, in process: the extractor's (stale, admit, step), the
     estimator's (step, None is dropped), the arbiter's (arm from the key, update); every
     message through the codec as on the bus (a payload its consumer cannot decode is
@@ -238,7 +238,7 @@ def live_trace(settings, model, frames) -> dict[int, float]:  # noqa: ANN001
     return trace
 
 
-def offline_trace(settings, model, frames) -> dict[int, float]:  # noqa: ANN001
+def offline_trace(settings, model, frames) -> dict[int, float]:
     pipeline = Pipeline(settings, {a: FcmEstimator(model, m=settings.m, weights=settings.weights) for a in ARMS})
     return {row.seq: row.msf for row in pipeline.run(frames)}
 
@@ -257,7 +257,7 @@ step = st.tuples(
 )
 
 
-def _frames(steps) -> list[KinematicsFrame]:  # noqa: ANN001
+def _frames(steps) -> list[KinematicsFrame]:
     sourced = "source" in Header.model_fields  # (not before the rule)
     frames, seq, t, source = [], 0, 0.0, "bridge-a"
     for lv, rv, how in steps:
@@ -304,7 +304,7 @@ def test_an_estimator_with_a_bad_model_version_sends_nothing():
         name = "versioned"
         model_version = -1
 
-        def estimate(self, f1, f2, f3):  # noqa: ANN001, ANN201
+        def estimate(self, f1, f2, f3):
             return (0.0, 1.0, 0.0), 1, 1.0
 
     est = Versioned()

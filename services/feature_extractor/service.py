@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import logging
 
-from sims.services.feature_extractor.features import FeatureExtractor
 from sims import keys
 from sims.config import Settings
 from sims.messages import Features, KinematicsFrame
 from sims.runtime import Composition, Node
 from sims.service import Service, serve
+from sims.services.feature_extractor.features import FeatureExtractor
 from sims.streams import announce_second_source
 
 log = logging.getLogger("sims.extractor")

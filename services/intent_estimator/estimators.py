@@ -8,12 +8,12 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, model_validator
 
-from sims.services.intent_estimator.fcm import fuse, memberships
 from sims import profiles
 from sims.errors import ConfigError, ModelRejected
 from sims.estimators import IntentEstimator, available, create, options  # noqa: F401  (the registry, as before)
 from sims.messages import FcmModel
 from sims.model import load_model, validate_model
+from sims.services.intent_estimator.fcm import fuse, memberships
 
 
 class FcmEstimator(IntentEstimator):

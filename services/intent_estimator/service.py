@@ -15,7 +15,6 @@ import json
 import logging
 import math
 
-from sims.services.intent_estimator.swap import Estimating
 from sims import keys
 from sims.bus import Reply
 from sims.codec import decode
@@ -25,6 +24,7 @@ from sims.estimators import create
 from sims.messages import LABELS, Features, Intent, ModelUpdate
 from sims.runtime import Composition, Node
 from sims.service import Service, serve
+from sims.services.intent_estimator.swap import Estimating
 
 log = logging.getLogger("sims.estimator")
 

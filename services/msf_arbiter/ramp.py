@@ -21,6 +21,16 @@ the followed one is fresh, a seq far above the last, a duplicate or an intent ou
 order is refused, and never moves the MSF. ``reason`` names the last refusal,
 ``refused`` says whether the last update was one.
 
+Start-up (an episode: the first intent while no arm is fresh, i.e. at start, after a
+new source is followed, or back from the fail-safe): nothing is emitted until every
+arm has an MSF at the same seq, or until ``stale_timeout_s`` after the episode's first
+intent (an arm still unheard then is stale, and the others vote without it). Without
+this join, an arm's seq t arriving after the other's t+1 would have t+1 computed
+without it, and t emitted after t+1 from t+1's base: live would differ from offline.
+No output is emitted for a seq below the last one emitted (unless a source restarted
+its count): such an intent still moves its arm's ramp, but its output is dropped and
+counted (``late``; ``late_drop`` says whether the last update was one).
+
 Beside it: :func:`to_scale` (an output as the Scale message) and
 :class:`EstimatorChoice` (which estimator drives the MSF, and the request that switches it).
 """
@@ -126,6 +136,10 @@ class MsfArbiter:
         self.rejected = 0
         self.reason: str | None = None  # why the last rejected intent was rejected
         self.refused = False  # whether the last update's intent was refused (reason says why)
+        self._last_seq = -1  # the last seq emitted (this episode, this count)
+        self._joining_ns: int | None = None  # the episode's first intent, until its first output
+        self.late = 0  # intents whose output was dropped: below the last seq emitted
+        self.late_drop = False  # whether the last update's output was one
         self.sources = SourceGate(p.stale_timeout_s)
 
     @property
@@ -149,13 +163,16 @@ class MsfArbiter:
                source: str = "") -> Output | None:
         """Apply one intent; return the new output once every fresh arm has reached ``seq``."""
         p = self.params
-        self.refused = False
+        self.refused = self.late_drop = False
         state = self.arms.get(arm)
         if state is None or label not in (FINE, NEUTRAL, COARSE) or not math.isfinite(confidence):
             self._reject(INVALID)
             return None
         stale_ns = self._stale_ns
         fresh = state.seen_ns is not None and now_ns - state.seen_ns <= stale_ns
+        # no arm fresh: an episode starts (begun below, once this intent is not refused)
+        episode = not fresh and not any(o.seen_ns is not None and now_ns - o.seen_ns <= stale_ns
+                                        for o in self.arms.values() if o is not state)
         if source != self.sources.source:
             # another source: refused while an arm of the followed one is fresh; else it
             # is followed from now on, and every arm starts afresh (none is fresh)
@@ -170,6 +187,13 @@ class MsfArbiter:
                 self._reject(verdict)  # ramps only move forward, and one step at a time
                 return None
             fresh = verdict != RESTART
+            if not fresh:
+                self._last_seq = -1  # the source restarted its count: so do the emitted seqs
+        if episode:
+            # before any output of the episode: every arm afresh, from the applied MSF
+            self._base = (-1, self._out_stamp_ns, self.msf)
+            self._last_seq = -1
+            self._joining_ns = now_ns
         if not fresh:
             # an arm coming back after going stale (or after its source restarted its
             # count) starts afresh: its seqs anew, and from what was applied before this
@@ -195,6 +219,17 @@ class MsfArbiter:
         for other in self.arms.values():
             if other is not state and other.seq < seq and other.seen_ns is not None and now_ns - other.seen_ns <= stale_ns:
                 return None  # a fresh arm has not reached this seq yet
+        if self._joining_ns is not None and now_ns - self._joining_ns <= stale_ns:
+            # start-up: the first output waits until every arm has an MSF at this seq
+            # (fresh, and heard at or before it), for at most the stale timeout
+            for other in self.arms.values():
+                if other is not state and (other.seen_ns is None or now_ns - other.seen_ns > stale_ns
+                                           or other.msf_at(seq) is None):
+                    return None
+        if seq < self._last_seq:
+            self.late += 1  # its seq's output is out already, or was passed by a later one
+            self.late_drop = True
+            return None
         return self._emit(seq, stamp_ns, now_ns)
 
     def _emit(self, seq: int, stamp_ns: int, now_ns: int) -> Output:
@@ -215,6 +250,7 @@ class MsfArbiter:
         limit = p.rate_limit * dt
         self.msf = min(max(prev_msf + min(max(target - prev_msf, -limit), limit), p.msf_min), p.msf_max)
         self._out_stamp_ns, self._out_seen_ns = stamp_ns, now_ns
+        self._last_seq, self._joining_ns = seq, None
         return Output(seq, stamp_ns, self.msf, self.arms["left"].msf if left is None else left,
                       self.arms["right"].msf if right is None else right, False, self.source)
 

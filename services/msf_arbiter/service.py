@@ -18,13 +18,13 @@ import json
 import logging
 import time
 
-from sims.services.msf_arbiter.ramp import EstimatorChoice, MsfArbiter, Output, RampParams, to_scale
 from sims import keys
 from sims.bus import Query
 from sims.config import Settings
 from sims.messages import ARMS, Intent
 from sims.runtime import Composition, Node, Percentiles
 from sims.service import Service, serve
+from sims.services.msf_arbiter.ramp import EstimatorChoice, MsfArbiter, Output, RampParams, to_scale
 from sims.streams import SECOND_SOURCE, announce_second_source
 
 log = logging.getLogger("sims.arbiter")

@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 import skfuzzy
 
-from sims.services.trainer.selection import select_sequences
 from sims.errors import ModelRejected
 from sims.model import FEATURES, FIT_M, FIT_WEIGHTS, FcmModel, fit_defaults, validate_model
+from sims.services.trainer.selection import select_sequences
 
 
 def fit_feature(x: np.ndarray, m: float = 2.0, seed: int = 0, error: float = 1e-6, maxiter: int = 1000) -> tuple[tuple[float, float, float], float]:

@@ -19,16 +19,16 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from sims.services.trainer.fit import refit
-from sims.services.trainer.selection import ArmTrainer
 from sims import keys, profiles
 from sims.bus import Query
 from sims.codec import encode
 from sims.config import Settings
 from sims.errors import ModelRejected
-from sims.messages import Features, FcmModel, Header, ModelUpdate
+from sims.messages import FcmModel, Features, Header, ModelUpdate
 from sims.runtime import Composition, Node, background_priority
 from sims.service import Service, serve
+from sims.services.trainer.fit import refit
+from sims.services.trainer.selection import ArmTrainer
 from sims.streams import NEXT, RESTART, announce_second_source
 
 log = logging.getLogger("sims.trainer")

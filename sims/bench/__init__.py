@@ -54,7 +54,7 @@ def _pct(values: list[float], q: float) -> float:
     return float("nan") if p is None else p
 
 
-def _latency(results: list, prefix: str = "") -> dict:  # noqa: ANN001
+def _latency(results: list, prefix: str = "") -> dict:
     """Medians over runs of p50 and p99, and the samples sent and received in all."""
     def med(q: float) -> int:
         return round(statistics.median(_pct(r.latency_us, q) for r in results))
@@ -63,7 +63,7 @@ def _latency(results: list, prefix: str = "") -> dict:  # noqa: ANN001
             f"{prefix}sent": sum(r.sent for r in results), f"{prefix}received": sum(r.received for r in results)}
 
 
-def _cpu_medians(results: list, mode: str, rate: float) -> list[dict]:  # noqa: ANN001
+def _cpu_medians(results: list, mode: str, rate: float) -> list[dict]:
     out = []
     for name in [c["service"] for c in results[0].cpu]:
         vals = [next(c for c in r.cpu if c["service"] == name) for r in results]
@@ -93,7 +93,7 @@ def machine() -> dict:
             "zenoh": version("eclipse-zenoh"), "date": time.strftime("%Y-%m-%d")}
 
 
-def _peer_entry(system: str, mode: str, rate: float, results: list) -> dict:  # noqa: ANN001
+def _peer_entry(system: str, mode: str, rate: float, results: list) -> dict:
     """A peer's figures as bench.json's ``peers`` list has them; cpu_pct is per relay
     (the relays' processes together, over the chain's relays: the one process's share
     when they run in one)."""

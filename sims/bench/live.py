@@ -20,13 +20,14 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from sims.bridge_dvrk.sim import SimSurgeon
 from sims import keys
 from sims.bench import relay
+from sims.bridge_dvrk.sim import SimSurgeon
 from sims.codec import decode, encode
 from sims.config import load_settings
 from sims.messages import Header, KinematicsFrame, Scale
 from sims.runtime import stop_processes, zenoh_config
+from sims.topology import instances
 
 WARMUP_S = 2.0
 HOPS = 4
@@ -164,23 +165,16 @@ class Bench:
         return Result(self.rate_hz, "", latencies, sent, received, cpu)
 
 
-SERVICES = [
-    ("feature-extractor-left", ["feature-extractor", "--arm", "left"]),
-    ("feature-extractor-right", ["feature-extractor", "--arm", "right"]),
-    ("intent-estimator-left", ["intent-estimator", "--arm", "left"]),
-    ("intent-estimator-right", ["intent-estimator", "--arm", "right"]),
-    ("msf-arbiter", ["msf-arbiter"]),
-]
-
-
 def pipeline(mode: str, rate_hz: float, seconds: float, port: int) -> Result:
     b = Bench(port, rate_hz)
+    services = instances(b.settings, source="none")  # sims up's, but the bridge: the bench is the source
     sims = [sys.executable, "-m", "sims"]
     if mode == "processes":
-        argvs = {name: [*sims, "run", *argv, *b.args] for name, argv in SERVICES}
+        argvs = {i.name: [*sims, "run", *i.argv(), *b.args] for i in services}
     else:
-        argvs = {"in-process (5 services)": [*sims, "up", "--in-process", "--no-trainer", "--source", "none", *b.args]}
-    return b.measure(mode, argvs, keys.alive_all(b.ns), len(SERVICES), keys.kinematics(b.ns), keys.msf(b.ns), seconds)
+        argvs = {f"in-process ({len(services)} services)": [*sims, "up", "--in-process", "--no-trainer",
+                                                           "--source", "none", *b.args]}
+    return b.measure(mode, argvs, keys.alive_all(b.ns), len(services), keys.kinematics(b.ns), keys.msf(b.ns), seconds)
 
 
 def _edges(topology: str, port: int) -> tuple[str, str, list[list[str]]]:

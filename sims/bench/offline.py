@@ -9,11 +9,11 @@ import time
 import numpy as np
 import skfuzzy
 
-from sims.services.intent_estimator.estimators import IntentEstimator
-from sims.services.intent_estimator.fcm import fuse, load_model
 from sims.config import load_settings
 from sims.messages import ARMS, KinematicsFrame
 from sims.offline import Pipeline, closed_loop_sim
+from sims.services.intent_estimator.estimators import IntentEstimator
+from sims.services.intent_estimator.fcm import fuse, load_model
 
 
 class NaiveFcmEstimator(IntentEstimator):

@@ -236,7 +236,7 @@ def dataflow(directory: Path, rate_hz: float, seconds: float) -> Path:
     return path
 
 
-def dora(rate_hz: float, seconds: float, port: int) -> live.Result:  # noqa: ARG001 - no port: dora picks its own
+def dora(rate_hz: float, seconds: float, port: int) -> live.Result:
     with tempfile.TemporaryDirectory(prefix="sims-bench-dora-") as d:
         directory = Path(d)
         flow = dataflow(directory, rate_hz, seconds)

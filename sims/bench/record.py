@@ -26,8 +26,8 @@ from pathlib import Path
 
 import zenoh
 
-from sims.bridge_dvrk.sim import SimSurgeon
 from sims import keys
+from sims.bridge_dvrk.sim import SimSurgeon
 from sims.codec import encode
 from sims.config import Settings, load_settings
 from sims.messages import Features, Scale, Stats

@@ -13,19 +13,27 @@ Python callback on Zenoh's thread.
 
 from __future__ import annotations
 
+import itertools
 import signal
 import sys
 import threading
+from collections.abc import Callable
+from typing import Any
 
 import zenoh
 
 
-def relay(session: zenoh.Session, key_in: str, key_out: str):  # noqa: ANN201
+def relay(session: zenoh.Session, key_in: str, key_out: str) -> tuple[zenoh.Publisher, zenoh.Subscriber[None]]:
     pub = session.declare_publisher(key_out, express=True)
-    return pub, session.declare_subscriber(key_in, zenoh.handlers.Callback(lambda s: pub.put(s.payload), indirect=False))
+
+    def forward(s: zenoh.Sample) -> None:
+        pub.put(s.payload)
+
+    return pub, session.declare_subscriber(key_in, zenoh.handlers.Callback(forward, indirect=False))
 
 
-def join(session: zenoh.Session, keys_in: list[str], key_out: str):  # noqa: ANN201
+def join(session: zenoh.Session, keys_in: list[str], key_out: str,
+         ) -> tuple[zenoh.Publisher, list[zenoh.Subscriber[None]]]:
     pub = session.declare_publisher(key_out, express=True)
     counts = [0] * len(keys_in)
     lock = threading.Lock()  # the inputs may arrive on different Zenoh threads
@@ -37,16 +45,22 @@ def join(session: zenoh.Session, keys_in: list[str], key_out: str):  # noqa: ANN
             if min(counts) > before:
                 pub.put(s.payload)
 
-    subs = [session.declare_subscriber(k, zenoh.handlers.Callback(lambda s, i=i: on(i, s), indirect=False))
+    def input_(i: int) -> Callable[[zenoh.Sample], None]:
+        return lambda s: on(i, s)
+
+    subs = [session.declare_subscriber(k, zenoh.handlers.Callback(input_(i), indirect=False))
             for i, k in enumerate(keys_in)]
     return pub, subs
 
 
-def end(session: zenoh.Session, key_in: str, kind: str):  # noqa: ANN201
+def end(session: zenoh.Session, key_in: str, kind: str) -> zenoh.Subscriber[Any]:
     if kind == ".ring":
         return session.declare_subscriber(key_in, zenoh.handlers.RingChannel(1))
     if kind == ".noop":
-        return session.declare_subscriber(key_in, zenoh.handlers.Callback(lambda s: None, indirect=False))
+        def nothing(_s: zenoh.Sample) -> None:
+            pass
+
+        return session.declare_subscriber(key_in, zenoh.handlers.Callback(nothing, indirect=False))
     raise ValueError(f"not an end: {kind!r} (.ring or .noop)")
 
 
@@ -60,7 +74,7 @@ def parse(edge: str) -> tuple[list[str], str]:
 
 def chain(keys: list[str]) -> list[str]:
     """The edges of a chain K0 -> K1 -> K2 ..."""
-    return [f"{a}>{b}" for a, b in zip(keys, keys[1:])]
+    return [f"{a}>{b}" for a, b in itertools.pairwise(keys)]
 
 
 def main(argv: list[str]) -> None:
@@ -75,7 +89,8 @@ def main(argv: list[str]) -> None:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with zenoh.open(zenoh_config(settings)) as session:
-        keep, tokens = [], []
+        keep: list[object] = []  # held, so nothing is undeclared until the end
+        tokens = []
         for ins, out in map(parse, edges):
             if out.startswith("."):
                 keep.append(end(session, ins[0], out))

@@ -11,14 +11,14 @@ import time
 
 import numpy as np
 
-from sims.bridge_dvrk.sim import SimSurgeon
-from sims.services.feature_extractor.features import FeatureExtractor
-from sims.services.trainer.fit import fit_model, refit
-from sims.services.trainer.selection import SequenceBuffer
 from sims import keys
+from sims.bridge_dvrk.sim import SimSurgeon
 from sims.codec import encode
 from sims.config import load_settings
 from sims.messages import Features, Header, Intent
+from sims.services.feature_extractor.features import FeatureExtractor
+from sims.services.trainer.fit import fit_model, refit
+from sims.services.trainer.selection import SequenceBuffer
 
 RATE_HZ = 60.0
 MINUTES = 10

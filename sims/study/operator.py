@@ -89,7 +89,7 @@ class _Hand:
     and the hand moves by that plan / the MSF the operator perceives now; a clutch's
     re-centring is planned in the hand's own space."""
 
-    __slots__ = ("home", "pos", "vel", "disp", "t0", "t1", "s_prev", "in_follower", "tremor")
+    __slots__ = ("disp", "home", "in_follower", "pos", "s_prev", "t0", "t1", "tremor", "vel")
 
     def __init__(self, home: Vec, tremor: list[tuple[float, float, float]]) -> None:
         self.home = home
@@ -136,7 +136,7 @@ class _Hand:
 
 
 class _Arm:
-    __slots__ = ("goal", "mode", "until", "subs", "carrying", "clutch_dir", "recentred")
+    __slots__ = ("carrying", "clutch_dir", "goal", "mode", "recentred", "subs", "until")
 
     def __init__(self, carrying: bool) -> None:
         self.goal: Goal | None = None

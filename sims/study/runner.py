@@ -30,8 +30,7 @@ import numpy as np
 
 from sims import metrics
 from sims.config import Settings, load_settings
-from sims.errors import ConfigError
-from sims.errors import ModelRejected
+from sims.errors import ConfigError, ModelRejected
 from sims.messages import ARMS, ArmKinematics, FcmModel, Header, KinematicsFrame, Side
 from sims.study.analysis import collision_context
 from sims.study.config import TASK_NAMES, StudyConfig
@@ -240,8 +239,8 @@ def _stepper(settings: Settings, model: FcmModel | None, live: bool, stack: Exit
 
         services = stack.enter_context(LiveServices(settings, model))
         return (lambda frame: (services.step(frame), {}, {})), services.msf
-    from sims.services.intent_estimator.estimators import create
     from sims.offline import Pipeline
+    from sims.services.intent_estimator.estimators import create
 
     estimators = {a: create(settings.arbiter_estimator, settings, a) for a in ARMS}
     if model is not None:

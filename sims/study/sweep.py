@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import itertools
 import json
-import textwrap
 import sys
+import textwrap
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
