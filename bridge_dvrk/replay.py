@@ -6,29 +6,25 @@ four blocks of 19 columns (MTML, MTMR, PSM left, PSM right): position (3), rotat
 Leader = MTM blocks, follower = PSM blocks; the files' own velocities are used.
 
 Rotations are taken as the nearest proper rotation of the file's matrix (see
-``_nearest_rotation``). A SIMS recording (``.kin``) is a stream of msgpack-encoded KinematicsFrame messages,
-as written by ``sims sim --out``. An MCAP recording gives its kinematics channel.
+``_nearest_rotation``). An MCAP recording (``sims record``, ``sims sim``, ``sims import``)
+gives its kinematics channel. The ``.kin`` format is retired (``sims import kin`` converts it).
 """
 
 from __future__ import annotations
 
-import logging
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
-import msgpack
 import numpy as np
 
-from sims.codec import encode, validate
 from sims.config import DvrkSettings, Settings
-from sims.errors import DecodeError, InputError
+from sims.errors import InputError
 from sims.messages import ArmKinematics, Header, KinematicsFrame, Side
 
 JIGSAWS_COLUMNS = 76
 JIGSAWS_RATE_HZ = 30.0
 _BLOCK = 19
-log = logging.getLogger("sims")
 _OFFSETS = {"left_leader": 0, "right_leader": 19, "left_follower": 38, "right_follower": 57}
 
 
@@ -110,58 +106,13 @@ def _is_float(s: str) -> bool:
     return True
 
 
-def write_recording(path: Path | str, frames: Iterable[KinematicsFrame], overwrite: bool = False) -> int:
-    """A ``.kin`` recording; an existing file is kept unless ``overwrite``."""
-    try:
-        f = open(path, "wb" if overwrite else "xb")
-    except FileExistsError:
-        raise InputError(f"{path} exists: a recording is never overwritten (choose another name, or --force)") from None
-    except OSError as exc:
-        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
-    n = 0
-    with f:
-        for frame in frames:
-            f.write(encode(frame))
-            n += 1
-    return n
-
-
-def read_recording(path: Path | str) -> list[KinematicsFrame]:
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
-    frames = []
-    unpacker = msgpack.Unpacker(raw=False, use_list=False, max_buffer_size=max(len(data), 1))
-    unpacker.feed(data)
-    end = 0  # where the last whole frame ends
-    try:
-        for i, obj in enumerate(unpacker):
-            try:
-                frames.append(validate(obj, KinematicsFrame))
-            except DecodeError as exc:
-                raise InputError(f"{path}: frame {i}: {exc}") from None
-            end = unpacker.tell()
-    except (msgpack.UnpackException, ValueError) as exc:
-        raise InputError(f"{path}: not a SIMS recording ({type(exc).__name__})") from None
-    left = len(data) - end
-    if left:  # the last frame is cut off: a writer that did not finish
-        if not frames:
-            raise InputError(f"{path}: no complete frame (the file ends inside the first, after {len(data)} bytes)")
-        log.warning("%s: truncated after %d frames (the file ends inside a frame; its last %d bytes are skipped)",
-                    path, len(frames), left)
-    if not frames:
-        raise InputError(f"{path}: no frames")
-    return frames
-
-
 def read_frames(path: Path | str, dvrk: DvrkSettings | None = None) -> list[KinematicsFrame]:
-    """Frames from a JIGSAWS ``.txt`` file, a SIMS ``.kin`` recording, the kinematics
-    channel of an MCAP recording (``sims record``, ``sims import``) or a ROS 2 bag of the
-    dVRK's topics (a rosbag2 folder, or its .mcap or .db3 file; ``dvrk`` maps its topics)."""
+    """Frames from a JIGSAWS ``.txt`` file, the kinematics channel of an MCAP recording
+    (``sims record``, ``sims sim``, ``sims import``) or a ROS 2 bag of the dVRK's topics (a
+    rosbag2 folder, or its .mcap or .db3 file; ``dvrk`` maps its topics). A ``.kin`` file
+    is refused in one line that says how to convert it."""
     from sims.bridge_dvrk.rosbag import is_rosbag, read_bag
-    from sims.recording import is_recording, read_kinematics  # only MCAP inputs need mcap
+    from sims.recording import is_recording, read_kinematics, refuse_kin  # only MCAP inputs need mcap
 
     path = Path(path)
     if not path.exists():
@@ -172,8 +123,7 @@ def read_frames(path: Path | str, dvrk: DvrkSettings | None = None) -> list[Kine
         raise InputError(f"{path} is a folder, not a ROS 2 bag (no metadata.yaml) nor a recording")
     if path.suffix == ".mcap" or is_recording(path):
         return read_kinematics(path)
-    if path.suffix == ".kin":
-        return read_recording(path)
+    refuse_kin(path)
     return read_jigsaws(path)
 
 

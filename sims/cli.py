@@ -18,7 +18,7 @@ from pydantic import BaseModel
 
 from sims.config import Settings, load_settings, parse_assignment, settings_json
 from sims import topology
-from sims.errors import ConfigError, SimsError
+from sims.errors import ConfigError, InputError, SimsError
 
 
 def _common(p: argparse.ArgumentParser, zenoh: bool = True) -> None:
@@ -149,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
 
     p = sub.add_parser("train", help="fit a user's models offline from recordings")
-    p.add_argument("recordings", nargs="+", type=Path, help="JIGSAWS .txt, .kin or .mcap")
+    p.add_argument("recordings", nargs="+", type=Path, help="JIGSAWS .txt, .mcap or a ROS 2 bag")
     p.add_argument("--user", required=True)
     _common(p, zenoh=False)
 
@@ -163,13 +163,13 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
 
     p = sub.add_parser("offline", help="the pipeline in one loop over a recording, to CSV")
-    p.add_argument("input", type=Path, help="JIGSAWS kinematics .txt, SIMS .kin or MCAP recording")
+    p.add_argument("input", type=Path, help="JIGSAWS kinematics .txt, MCAP recording or ROS 2 bag")
     p.add_argument("--out", type=Path, required=True, help="trace CSV")
     _common(p, zenoh=False)
 
-    p = sub.add_parser("sim", help="record a closed-loop simulated session (no Zenoh) to a .kin file")
+    p = sub.add_parser("sim", help="record a closed-loop simulated session (no Zenoh) to an MCAP file")
     p.add_argument("--duration", type=float, default=60.0)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="the .mcap recording to write")
     p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     _common(p, zenoh=False)
 
@@ -194,6 +194,11 @@ def build_parser() -> argparse.ArgumentParser:
     isub = p.add_subparsers(dest="import_format", required=True, metavar="FORMAT")
     ip = isub.add_parser("jigsaws", help="JIGSAWS kinematics files, one recording each")
     ip.add_argument("files", nargs="+", type=Path, help="JIGSAWS kinematics .txt files")
+    ip.add_argument("--out", type=Path, required=True, help="directory for the .mcap files")
+    ip.add_argument("--force", action="store_true", help="overwrite recordings that exist in DIR")
+    _common(ip, zenoh=False)
+    ip = isub.add_parser("kin", help="the retired .kin recordings (sims sim before MCAP), one recording each")
+    ip.add_argument("files", nargs="+", type=Path, help=".kin files")
     ip.add_argument("--out", type=Path, required=True, help="directory for the .mcap files")
     ip.add_argument("--force", action="store_true", help="overwrite recordings that exist in DIR")
     _common(ip, zenoh=False)
@@ -389,10 +394,14 @@ def dispatch(args: argparse.Namespace) -> int:
         print(f"{frames} frames, {n} rows -> {args.out}", file=sys.stderr)
         return 0
     if args.command == "sim":
-        from sims.bridge_dvrk.replay import write_recording
+        from sims.importer import write_frames
         from sims.offline import closed_loop_sim
 
-        n = write_recording(args.out, closed_loop_sim(settings, args.duration), overwrite=args.force)
+        if args.out.suffix == ".kin":
+            raise InputError(f"{args.out}: sims sim writes MCAP (the .kin format is retired); give --out NAME.mcap")
+        meta = {"format": "sims sim", "seed": str(settings.seed), "rate_hz": str(settings.rate_hz)}
+        n = write_frames(args.out, settings.namespace, closed_loop_sim(settings, args.duration), meta,
+                         overwrite=args.force)
         print(f"{n} frames -> {args.out}", file=sys.stderr)
         return 0
     if args.command == "study":
@@ -437,9 +446,10 @@ def _tools(args: argparse.Namespace, settings: Settings) -> int:
         done = import_rosbag2(args.bag, args.out, settings, overwrite=args.force)
         print(f"{done.source}: {done.frames} frames -> {done.out}", file=sys.stderr)
     elif args.command == "import":
-        from sims.importer import import_jigsaws
+        from sims.importer import import_jigsaws, import_kin
 
-        for done in import_jigsaws(args.files, args.out, settings.namespace, overwrite=args.force):
+        read = import_kin if args.import_format == "kin" else import_jigsaws
+        for done in read(args.files, args.out, settings.namespace, overwrite=args.force):
             print(f"{done.source}: {done.frames} frames -> {done.out}", file=sys.stderr)
     elif args.command == "export":
         from sims.importer import export_rosbag2

@@ -248,6 +248,7 @@ class RecordingReader:
         self.channels: dict[str, tuple[Channel, Schema | None]] = {}  # per topic, as read
         if not self.path.exists():
             raise InputError(f"input file not found: {self.path}")
+        refuse_kin(self.path)
         try:
             with open(self.path, "rb") as f:
                 head = f.read(len(MAGIC))
@@ -444,6 +445,14 @@ def is_recording(path: Path | str) -> bool:
             return f.read(len(MAGIC)) == MAGIC
     except OSError:
         return False
+
+
+def refuse_kin(path: Path) -> None:
+    """A ``.kin`` file (msgpack frames, what ``sims sim`` wrote before MCAP) is read by no
+    tool: one line saying how to convert it, once."""
+    if path.suffix == ".kin" and not is_recording(path):
+        raise InputError(f"{path}: the .kin format is retired; convert it once with "
+                         f"`sims import kin {path} --out DIR` and use the .mcap it writes")
 
 
 def read_kinematics(path: Path | str) -> list[KinematicsFrame]:

@@ -60,7 +60,7 @@ class ServiceSpec:
 SERVICES: tuple[ServiceSpec, ...] = (
     ServiceSpec("bridge", "sims.bridge_dvrk.service:main", "the dVRK bridge: a source's frames out, the MSF to the robot", (
         Arg("--source", "source", {"default": "sim", "choices": SOURCES}),
-        Arg("--input", "input_path", {"type": Path, "help": "recording for --source replay (JIGSAWS .txt, .kin, .mcap or a ROS 2 bag)"}),
+        Arg("--input", "input_path", {"type": Path, "help": "recording for --source replay (JIGSAWS .txt, .mcap or a ROS 2 bag)"}),
         Arg("--robot", "robot", {"metavar": "ENDPOINT", "help": ROBOT_HELP}, kwarg=False),
     ), per="source"),
     ServiceSpec("feature-extractor", "sims.services.feature_extractor.service:main", "one arm's features from the kinematics",
