@@ -22,6 +22,7 @@ from sims import keys
 from sims.bench import live
 from sims.config import load_settings
 from sims.runtime import stop_processes, zenoh_config
+from sims.topology import instances
 
 COUNTS = (1, 2, 4, 8)
 VIAS = ("router", "peers")
@@ -67,7 +68,8 @@ def run(n: int, via: str, rate_hz: float, seconds: float, port: int) -> dict:
                 spawn(f"pipeline {ns}", [*sims, "up", "--in-process", "--no-trainer", "--source", "none",
                                          "--connect", endpoint, *mode, "--namespace", ns, "--rate-hz", str(rate_hz)])
             end = time.monotonic() + 30 + 10 * n
-            while sum(len(list(session.liveliness().get(keys.alive_all(ns), timeout=1.0))) >= 5
+            n_alive = len(instances(settings, source="none"))  # each pipeline's services (sims/topology.py)
+            while sum(len(list(session.liveliness().get(keys.alive_all(ns), timeout=1.0))) >= n_alive
                       for ns in namespaces) < n:
                 if time.monotonic() > end or any(p.poll() is not None for p in procs.values()):
                     raise RuntimeError(f"{n} pipelines via {via} did not come up")
