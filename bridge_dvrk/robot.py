@@ -76,7 +76,7 @@ def robot_zenoh_config(d: DvrkSettings) -> zenoh.Config:
         conf.insert_json5("connect/retry", json.dumps(RETRY))
         if d.zenoh_config is None:
             conf.insert_json5("listen/endpoints", "[]")  # nothing on the robot's side connects to SIMS
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - zenoh's config errors, reported as the setting's
         raise ConfigError(f"setting 'dvrk': the robot session's zenoh settings were rejected: {exc}") from None
     return conf
 
@@ -185,7 +185,7 @@ class RobotLink:
         for thing in reversed(self._held):
             try:
                 thing.undeclare()
-            except Exception:  # already gone with the session: nothing to release
+            except Exception:  # noqa: BLE001 - already gone with the session: nothing to release
                 pass
         for s in (self.session, self._opened):
             if s is not None:
@@ -196,7 +196,7 @@ class RobotLink:
         while not self._stop.is_set():
             try:
                 session = zenoh.open(self._config)
-            except Exception as exc:  # ZError: no router answered; try again
+            except Exception as exc:  # noqa: BLE001 - ZError: no router answered; try again
                 why = str(exc).split(" at /")[0].strip()  # Zenoh appends its source location
                 # "Unable to connect to any of [...]" says no more than the endpoint named already
                 self.state.connect_error = None if why.startswith("Unable to connect") else why

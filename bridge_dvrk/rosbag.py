@@ -23,6 +23,7 @@ types): the kinematics on the dVRK's own topics, and SIMS's results on ``/sims/.
 from __future__ import annotations
 
 import logging
+import shutil
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -30,9 +31,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
 from sims.bridge_dvrk.assembler import FrameAssembler
+from sims.bridge_dvrk.replay import nominal_rate_hz
 from sims.bridge_dvrk.ros import (
     BOOL,
     JOINT_STATE,
@@ -75,7 +78,6 @@ def is_rosbag(path: Path | str) -> bool:
         return True
     if _magic(p, len(MCAP_MAGIC)) != MCAP_MAGIC:
         return False
-    from mcap.reader import make_reader
 
     try:
         with open(p, "rb") as f:
@@ -143,7 +145,6 @@ def read_bag(path: Path | str, d: DvrkSettings | None = None) -> Bag:
     if not bag.frames:
         raise InputError(f"{path}: no frame: no valid sample of every arm's pose "
                          f"({dict(bag.dropped) or 'nothing dropped'})")
-    from sims.bridge_dvrk.replay import nominal_rate_hz
 
     bag.rate_hz = nominal_rate_hz(bag.frames) or 0.0
     if bag.dropped:
@@ -193,8 +194,6 @@ def write_bag(out: Path, frames: Iterable[KinematicsFrame], scales: Iterable[Sca
               intents: Iterable[Intent] = (), d: DvrkSettings | None = None, distro: str = "jazzy",
               storage: str = "mcap", overwrite: bool = False) -> Counter[str]:
     """A ROS 2 bag of a SIMS recording; returns the messages written per topic."""
-    import shutil
-
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 

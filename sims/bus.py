@@ -88,7 +88,7 @@ class ZenohBus:
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None:
                 callback(Reply(ok=reply.ok.payload.to_bytes()))
-            else:
+            elif reply.err is not None:  # a reply is one or the other
                 callback(Reply(err=reply.err.payload.to_string()))
 
         self.session.get(key, on_reply, payload=payload, timeout=timeout)
@@ -96,6 +96,60 @@ class ZenohBus:
     def close(self) -> None:
         if self.owned:
             self.session.close()
+
+
+class LocalFirstBus(ZenohBus):
+    """A composition's bus with its in-process hops delivered directly (a lever measured
+    by ``python -m sims.bench.levers local``; off unless ``SIMS_LOCAL_FIRST=1``): a put
+    calls the composition's own subscribers of that key first, with the bytes, on the
+    putting thread, then puts the payload on Zenoh for everyone else (monitors, the
+    recorder, other processes). The composition's subscribers take only remote samples
+    from Zenoh (``Locality.REMOTE``), so nothing arrives twice; what they take is still
+    decoded and validated by their Node, as from Zenoh."""
+
+    def __init__(self, session: zenoh.Session, owned: bool = True) -> None:
+        super().__init__(session, owned)
+        self._local: list[_Entry] = []
+        self._version = 0  # the subscriber table's, for the publishers' cached matches
+
+    def declare_publisher(self, key: str, express: bool = True) -> Publisher:
+        return _LocalFirstPublisher(self, key, super().declare_publisher(key, express))
+
+    def declare_subscriber(self, key: str, callback: Callable[[bytes], None]) -> Declared:
+        def on_sample(sample: zenoh.Sample) -> None:
+            callback(sample.payload.to_bytes())
+
+        remote = self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False),
+                                                 allowed_origin=zenoh.Locality.REMOTE)
+        local = _Entry(self._local, key, callback)
+        self._version += 1
+        bus = self
+
+        class Both:
+            def undeclare(self) -> None:
+                local.undeclare()
+                bus._version += 1
+                remote.undeclare()
+
+        return Both()
+
+
+class _LocalFirstPublisher:
+    def __init__(self, bus: LocalFirstBus, key: str, pub: Publisher) -> None:
+        self.bus, self.key, self.pub = bus, key, pub
+        self._version = -1
+        self._subs: list[Callable[[bytes], None]] = []
+
+    def put(self, payload: bytes) -> None:
+        if self._version != self.bus._version:
+            self._version = self.bus._version
+            self._subs = [e.fn for e in self.bus._local if e.fn is not None and intersects(e.key, self.key)]
+        for fn in self._subs:
+            fn(payload)
+        self.pub.put(payload)
+
+    def undeclare(self) -> None:
+        self.pub.undeclare()
 
 
 def intersects(a: str, b: str) -> bool:
@@ -163,14 +217,14 @@ class MemoryBus:
     def put(self, key: str, payload: bytes) -> None:
         self.sent.append((key, payload))
         for sub in list(self._subscribers):
-            if intersects(sub.key, key):
+            if sub.fn is not None and intersects(sub.key, key):  # a subscriber always has its fn
                 sub.fn(payload)
 
     def get(self, key: str, callback: Callable[[Reply], None], payload: str | bytes | None = None,
             timeout: float = 1.0) -> None:
         data = payload.encode() if isinstance(payload, str) else payload
         for q in list(self._queryables):
-            if intersects(q.key, key):
+            if q.fn is not None and intersects(q.key, key):  # a queryable always has its fn
                 def reply(_key: str, body: bytes | str) -> None:
                     callback(Reply(ok=body.encode() if isinstance(body, str) else body))
 

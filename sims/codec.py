@@ -24,7 +24,7 @@ def encode(message: BaseModel) -> bytes:
 def decode(data: bytes | bytearray | memoryview, model: type[M]) -> M:
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=False)
-    except Exception as exc:  # msgpack raises several unrelated types on bad bytes
+    except Exception as exc:  # noqa: BLE001 - msgpack raises several unrelated types on bad bytes
         raise DecodeError("msgpack", f"not a msgpack payload ({type(exc).__name__})") from None
     return validate(obj, model)
 

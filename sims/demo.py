@@ -59,7 +59,7 @@ class Observer:
             name = LABELS[last] if last is not None else "-"
             parts.append(f"{arm} {name:<7} ({self.confidence.get(arm, 0.0):.2f})")
         msf = self.msf[max(self.msf)] if self.msf else float("nan")
-        bar = "#" * int(round((msf - 0.0) * 50)) if msf == msf else ""
+        bar = "#" * round((msf - 0.0) * 50) if msf == msf else ""
         parts.append(f"MSF {msf:.3f} {bar}")
         return "  ".join(parts)
 

@@ -27,7 +27,7 @@ The contract, checked for every registered estimator by tests/test_estimator_con
 from __future__ import annotations
 
 from importlib.metadata import entry_points
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, cast
 
 from pydantic import BaseModel, ValidationError
 
@@ -91,7 +91,7 @@ class IntentEstimator:
             arm=features.arm,
             impl=self.name,
             scores=scores,
-            label=label,
+            label=cast(Literal[0, 1, 2], label),  # in range: checked above
             confidence=confidence,
             model_version=self.model_version,
         )

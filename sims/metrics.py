@@ -15,6 +15,7 @@ evenly spaced: each sample holds until the next one (the last for the median per
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -127,7 +128,7 @@ def segments(t: Any, seq: Any, max_gap_s: float) -> list[slice]:
     dt = np.diff(t)
     cut = np.flatnonzero((dt > max_gap_s) | (dt < 0) | (np.diff(s) < 0)) + 1
     bounds = [0, *cut.tolist(), int(t.size)]
-    return [slice(a, b) for a, b in zip(bounds, bounds[1:]) if b > a]
+    return [slice(a, b) for a, b in itertools.pairwise(bounds) if b > a]
 
 
 def _t_any(t: Any) -> np.ndarray:

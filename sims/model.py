@@ -13,6 +13,7 @@ import json
 import math
 from importlib import resources
 from pathlib import Path
+from typing import Literal
 
 from pydantic import ValidationError
 
@@ -22,7 +23,7 @@ from sims.messages import FcmModel
 
 __all__ = ["FEATURES", "FIT_M", "FIT_WEIGHTS", "FcmModel", "fit_defaults", "load_model", "validate_model"]
 
-FEATURES = ("f1", "f2", "f3")
+FEATURES: tuple[Literal["f1", "f2", "f3"], ...] = ("f1", "f2", "f3")
 FIT_M = 2.0  # the paper's fuzzifier
 FIT_WEIGHTS = (1.0, 1.0, 1.0)  # the paper's fusion weights
 
@@ -30,7 +31,7 @@ FIT_WEIGHTS = (1.0, 1.0, 1.0)  # the paper's fusion weights
 def fit_defaults(settings: Settings) -> tuple[float, tuple[float, float, float]]:
     """(m, weights) a fit uses: the settings' overrides, else the paper's."""
     m = FIT_M if settings.m is None else settings.m
-    weights = FIT_WEIGHTS if settings.weights is None else tuple(settings.weights)
+    weights = FIT_WEIGHTS if settings.weights is None else settings.weights
     return m, weights
 
 

@@ -7,14 +7,16 @@ and the same recording replayed through the live services give the same MSF trac
 from __future__ import annotations
 
 import csv
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import NamedTuple
 
+from sims.bridge_dvrk.replay import at_source_rate, read_frames
+from sims.bridge_dvrk.sim import SimSurgeon
 from sims.config import Settings
 from sims.errors import InputError
 from sims.estimators import IntentEstimator, create
-from sims.messages import ARMS, KinematicsFrame
+from sims.messages import ARMS, Arm, KinematicsFrame
 from sims.services.feature_extractor.features import FeatureExtractor
 from sims.services.msf_arbiter.ramp import MsfArbiter, RampParams
 
@@ -40,7 +42,7 @@ class Row(NamedTuple):
 class Pipeline:
     """Extractor + estimator per arm, one arbiter: frame in, one row per arm out."""
 
-    def __init__(self, settings: Settings, estimators: dict[str, IntentEstimator] | None = None) -> None:
+    def __init__(self, settings: Settings, estimators: Mapping[Arm, IntentEstimator] | None = None) -> None:
         impl = settings.arbiter_estimator
         self.extractors = {a: FeatureExtractor.from_settings(a, settings) for a in ARMS}
         self.estimators = estimators or {a: create(impl, settings, a) for a in ARMS}
@@ -95,8 +97,6 @@ def write_trace(path: Path | str, rows: Iterable[Row]) -> int:
 
 def closed_loop_sim(settings: Settings, duration_s: float) -> Iterator[KinematicsFrame]:
     """The simulated dVRK driven by the offline pipeline's own MSF (no Zenoh)."""
-    from sims.bridge_dvrk.sim import SimSurgeon
-
     sim = SimSurgeon(seed=settings.seed, rate_hz=settings.rate_hz)
     pipeline = Pipeline(settings)
     period_ns = round(1e9 / settings.rate_hz)
@@ -112,13 +112,11 @@ PROGRESS_MIN_FRAMES = 5000  # below this a run takes well under a second: no bar
 def run_file(settings: Settings, input_path: Path, out: Path, progress: bool = True) -> tuple[int, int]:
     """``sims offline``: a JIGSAWS file, an MCAP recording or a ROS 2 bag to a trace CSV;
     returns (frames, rows). A progress bar on stderr for long inputs (on a terminal)."""
-    from sims.bridge_dvrk.replay import at_source_rate, read_frames
-
     Pipeline(settings)  # a bad model fails before a long read
     frames = read_frames(input_path, settings.dvrk)
     pipeline = Pipeline(at_source_rate(settings, frames))  # the source's rate, for the first step too
     if progress and len(frames) >= PROGRESS_MIN_FRAMES:
-        from tqdm import tqdm
+        from tqdm import tqdm  # about 40 ms, for a long input only (the study's workers import this module)
 
         frames_in: Iterable[KinematicsFrame] = tqdm(frames, desc="offline", unit=" frames", disable=None)
     else:

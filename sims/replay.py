@@ -28,6 +28,7 @@ import zenoh
 from pydantic import BaseModel
 
 from sims import keys
+from sims.bridge_dvrk.rosbag import is_rosbag, read_bag
 from sims.codec import encode
 from sims.config import Settings
 from sims.errors import ConfigError, InputError
@@ -62,7 +63,7 @@ class KeySelector:
         self._default = not patterns
         try:
             self._exprs = [(p.startswith(keys.ROOT + "/"), zenoh.KeyExpr(p.strip("/"))) for p in patterns or []]
-        except Exception as exc:  # zenoh rejects a malformed key expression with its own error
+        except Exception as exc:  # noqa: BLE001 - zenoh rejects a malformed key expression with its own error
             raise ConfigError(f"setting 'keys': {exc}") from None
         self._cache: dict[str, bool] = {}
 
@@ -78,9 +79,10 @@ class KeySelector:
 
 def wait_for_subscriber(node: Node, pub: zenoh.Publisher, timeout_s: float = MATCH_TIMEOUT_S) -> bool:
     end = time.time_ns() + timeout_s * 1e9
-    while not pub.matching_status.matching and time.time_ns() < end and not node.stop.is_set():
+    # zenoh's stub types matching_status as bool; it is a MatchingStatus (.matching)
+    while not pub.matching_status.matching and time.time_ns() < end and not node.stop.is_set():  # type: ignore[attr-defined]
         node.serve_until(time.time_ns() + 20_000_000)
-    return pub.matching_status.matching
+    return pub.matching_status.matching  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True)
@@ -97,8 +99,6 @@ class BagFrames:
     NAMESPACE = "bag"
 
     def __init__(self, path: Path, settings: Settings) -> None:
-        from sims.bridge_dvrk.rosbag import read_bag
-
         self.bag = read_bag(path, settings.dvrk)
         self.topic = keys.kinematics(self.NAMESPACE)
         self.topics = {self.topic}
@@ -114,8 +114,6 @@ class BagFrames:
 
 
 def _open(path: Path, settings: Settings) -> RecordingReader | BagFrames:
-    from sims.bridge_dvrk.rosbag import is_rosbag
-
     return BagFrames(Path(path), settings) if is_rosbag(path) else RecordingReader(path)
 
 

@@ -29,10 +29,14 @@ from typing import Any
 import numpy as np
 
 from sims import metrics
+from sims.bridge_dvrk.replay import at_source_rate
+from sims.bridge_dvrk.rosbag import is_rosbag, read_bag
 from sims.config import Settings
 from sims.errors import ConfigError, InputError, SimsError
 from sims.messages import ARMS, LABELS, Intent, KinematicsFrame, Scale
-from sims.recording import RecordingReader
+from sims.offline import Pipeline
+from sims.profiles import starting_model
+from sims.recording import MODEL_METADATA, SETTINGS_METADATA, RecordingReader
 
 LABEL_COLOURS = {"fine": "#2b83ba", "neutral": "#bdbdbd", "coarse": "#d7191c"}
 CLUTCH_COLOUR = "#fdae61"
@@ -81,8 +85,6 @@ class Trace:
 
 
 def load_trace(path: Path, settings: Settings) -> Trace:
-    from sims.bridge_dvrk.rosbag import is_rosbag
-
     if is_rosbag(path):
         return _bag_trace(path, settings)
     reader = RecordingReader(path)
@@ -146,9 +148,6 @@ def _unlabelled(n: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], d
 def _run_offline(frames: list[KinematicsFrame], settings: Settings, scores: dict[str, np.ndarray],
                  labels: dict[str, np.ndarray], msf_arm: dict[str, np.ndarray], msf: np.ndarray) -> None:
     """Labels and MSF of a recording that has none: the offline pipeline, at the source's rate."""
-    from sims.bridge_dvrk.replay import at_source_rate
-    from sims.offline import Pipeline
-
     pipeline = Pipeline(at_source_rate(settings, frames))
     for i, frame in enumerate(frames):
         for row in pipeline.step(frame):
@@ -160,8 +159,6 @@ def _run_offline(frames: list[KinematicsFrame], settings: Settings, scores: dict
 
 def _bag_trace(path: Path, settings: Settings) -> Trace:
     """A ROS 2 bag of the dVRK's topics: its frames through the offline pipeline."""
-    from sims.bridge_dvrk.rosbag import read_bag
-
     bag = read_bag(path, settings.dvrk)
     frames, n = bag.frames, len(bag.frames)
     scores, labels, msf_arm, msf = _unlabelled(n)
@@ -272,7 +269,7 @@ def _thin(n: int) -> slice:
 def _window(t: np.ndarray) -> int:
     """Samples in SMOOTH_S at the trace's own rate (odd, at least 1)."""
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-    n = int(round(SMOOTH_S / dt)) if dt > 0 else 1
+    n = round(SMOOTH_S / dt) if dt > 0 else 1
     return max(1, n | 1)
 
 
@@ -436,8 +433,6 @@ SHOWN_SETTINGS = (("rate_hz", "kinematics rate (Hz)"), ("msf_min", "MSF min"), (
 def used_settings(tr: Trace, settings: Settings) -> tuple[dict[str, Any], str]:
     """The settings the labels and MSF came from: the recording's when it carries them
     and the labels are recorded; else this run's (the offline pipeline used them)."""
-    from sims.recording import SETTINGS_METADATA
-
     recorded = tr.metadata.get(SETTINGS_METADATA, {}).get("json")
     if recorded and tr.origin.startswith("recorded"):
         try:
@@ -450,8 +445,6 @@ def used_settings(tr: Trace, settings: Settings) -> tuple[dict[str, Any], str]:
 
 
 def used_models(tr: Trace, settings: Settings) -> tuple[dict[str, dict[str, Any] | None], str]:
-    from sims.recording import MODEL_METADATA
-
     recorded = tr.metadata.get(MODEL_METADATA, {})
     if recorded and tr.origin.startswith("recorded"):
         out: dict[str, dict[str, Any] | None] = {}
@@ -461,7 +454,6 @@ def used_models(tr: Trace, settings: Settings) -> tuple[dict[str, dict[str, Any]
             except ValueError:
                 out[a] = None
         return out, "the starting model of each arm, recorded with the session"
-    from sims.profiles import starting_model
 
     try:
         return ({a: json.loads(starting_model(settings, a).model_dump_json()) for a in ARMS},

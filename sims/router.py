@@ -18,6 +18,7 @@ def main(settings: Settings, duration_s: float | None = None) -> int:
     z = settings.zenoh.model_dump(exclude_unset=True)
     settings = settings.model_copy(update={"zenoh": type(settings.zenoh)(**{**z, "mode": "router"})})
     with Node(settings, "router", instance_name()) as node:
+        assert node.session is not None  # a Node's session is open inside its with
         print(f"sims router {node.session.info.zid()} up", file=sys.stderr, flush=True)
         node.spin(duration_s)
     return 0

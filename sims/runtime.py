@@ -32,8 +32,9 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 from pydantic import BaseModel
@@ -45,6 +46,9 @@ from sims.config import DEFAULT_ENDPOINT, DEFAULT_SECURE_ENDPOINT, Settings
 from sims.errors import ConfigError, DecodeError
 from sims.messages import Header, Stats
 from sims.secure import apply_tls, refuse_composition
+
+if TYPE_CHECKING:
+    import subprocess
 
 log = logging.getLogger("sims")
 
@@ -127,7 +131,7 @@ def zenoh_config(settings: Settings, service: str | None = None) -> zenoh.Config
             apply_tls(conf, z.secure, service)
     except ConfigError:
         raise
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - zenoh's config errors, reported as the settings'
         raise ConfigError(f"zenoh settings rejected: {exc}") from None
     return conf
 
@@ -135,20 +139,20 @@ def zenoh_config(settings: Settings, service: str | None = None) -> zenoh.Config
 MAX_CONFIG_DEPTH = 64  # a real zenoh config nests about 6 deep
 
 
-def load_zenoh_file(path, setting: str) -> zenoh.Config:  # noqa: ANN001
+def load_zenoh_file(path: Path | str, setting: str) -> zenoh.Config:
     """A Zenoh JSON5 config file, or a one-line ConfigError naming ``setting``."""
     _check_nesting(path)
     try:
         return zenoh.Config.from_file(str(path))
-    except Exception as exc:  # zenoh raises ZError with the parser's message
+    except Exception as exc:  # noqa: BLE001 - zenoh raises ZError with the parser's message
         raise ConfigError(f"setting '{setting}': cannot load {path}: {_one_line(exc)}") from None
 
 
-def _check_nesting(path) -> None:  # noqa: ANN001
+def _check_nesting(path: Path | str) -> None:
     """Zenoh's JSON5 parser recurses without a limit and a file nested some thousands
     deep crashes the process (SIGSEGV): refuse one nested deeper than any config."""
     try:
-        text = open(path, "rb").read().decode("utf-8", "replace")
+        text = Path(path).read_bytes().decode("utf-8", "replace")
     except OSError:
         return  # zenoh's own error names the file
     # strings and comments out of the way (a string may hold brackets, a comment quotes)
@@ -174,7 +178,7 @@ def _one_line(exc: Exception) -> str:
     return f"at {where}: {what}" if where else what
 
 
-def percentile(values, q: float) -> float | None:  # noqa: ANN001
+def percentile(values: Iterable[float], q: float) -> float | None:
     """The q-quantile of ``values`` (nearest rank), or None when there are none."""
     s = sorted(values)
     return s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))] if s else None
@@ -211,7 +215,12 @@ class Composition:
         refuse_composition(self.settings.zenoh.secure)
         zenoh.try_init_log_from_env()
         self.session = zenoh.open(zenoh_config(self.settings))
-        self.bus = ZenohBus(self.session, owned=False)
+        if os.environ.get("SIMS_LOCAL_FIRST") == "1":  # a lever under measurement (sims/bus.py)
+            from sims.bus import LocalFirstBus
+
+            self.bus = LocalFirstBus(self.session, owned=False)
+        else:
+            self.bus = ZenohBus(self.session, owned=False)
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -231,7 +240,7 @@ class Composition:
         def guard(name: str, fn: Callable[..., None], kwargs: dict[str, Any]) -> None:
             try:
                 fn(self.settings, **kwargs, composition=self)
-            except BaseException as exc:  # reported below; the others must stop too
+            except BaseException as exc:  # noqa: BLE001 - reported below; the others must stop too
                 errors.append(exc)
                 log.error("%s stopped: %s", name, exc)
                 self.stop.set()
@@ -317,12 +326,12 @@ class Node:
         for thing in reversed(self._declared):
             try:
                 thing.undeclare()
-            except Exception:  # already gone with the session: nothing to release
+            except Exception:  # noqa: BLE001 - already gone with the session: nothing to release
                 pass
         for pub in self._publishers.values():
             try:
                 pub.undeclare()
-            except Exception:
+            except Exception:  # noqa: BLE001 - already gone with the session: nothing to release
                 pass
         if self.bus is not None and self._owns_bus:
             self.bus.close()
@@ -363,7 +372,7 @@ class Node:
                     if self._pending == 0:  # nothing older waits: in order to handle now
                         try:
                             work(item)
-                        except Exception as exc:  # a bug: stop the service as the worker would
+                        except Exception as exc:  # noqa: BLE001 - a bug: stop the service as the worker would
                             self._failed = exc
                             self.stop.set()
                         return
@@ -541,17 +550,17 @@ def background_priority() -> None:
         pass
 
 
-def stop_processes(procs, grace_s: float = 5.0) -> None:  # noqa: ANN001
+def stop_processes(procs: Iterable[subprocess.Popen[Any] | None], grace_s: float = 5.0) -> None:
     """SIGTERM to every process still running, then SIGKILL to any that has not exited
     within ``grace_s`` (the processes share one grace period)."""
     import subprocess
 
-    procs = [p for p in procs if p is not None]
-    for p in procs:
+    started = [p for p in procs if p is not None]
+    for p in started:
         if p.poll() is None:
             p.terminate()
     deadline = time.monotonic() + grace_s
-    for p in procs:
+    for p in started:
         try:
             p.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:

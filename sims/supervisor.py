@@ -95,9 +95,10 @@ class Child:
 
 
 def service_commands(settings: Settings, impls: list[str] | None = None, source: str = "sim",
-                     input_path: Path | None = None, trainer: bool = False) -> dict[str, list[str]]:
+                     input_path: Path | None = None, trainer: bool = False,
+                     fuse_arms: bool = False) -> dict[str, list[str]]:
     """Each instance's ``sims run`` arguments, from the topology."""
-    return {i.name: i.argv() for i in instances(settings, impls, source, input_path, trainer)}
+    return {i.name: i.argv() for i in instances(settings, impls, source, input_path, trainer, fuse_arms)}
 
 
 def check_impls(settings: Settings, impls: list[str] | None) -> None:
@@ -175,12 +176,13 @@ def _how(rc: int) -> str:
 
 def _last_error(lines: list[str]) -> str | None:
     errors = [line for line in lines if line.startswith("sims: error: ")]
-    return (errors or lines or [None])[-1]
+    return (errors or lines)[-1] if errors or lines else None
 
 
 class Supervisor:
     def __init__(self, settings: Settings, impls: list[str] | None = None, source: str = "sim",
-                 input_path: Path | None = None, trainer: bool = False, check: bool = True) -> None:
+                 input_path: Path | None = None, trainer: bool = False, check: bool = True,
+                 fuse_arms: bool = False) -> None:
         self.settings = settings
         self._impls = impls
         self._check = check
@@ -191,7 +193,7 @@ class Supervisor:
             # a replay bridge is done at the end of its recording
             Child(i.name, [sys.executable, "-m", "sims", "run", *i.argv(), "--config", str(config)],
                   once=i.kwargs.get("source") == "replay")
-            for i in instances(settings, impls, source, input_path, trainer)
+            for i in instances(settings, impls, source, input_path, trainer, fuse_arms)
         ]
         self.stop = threading.Event()
         self.gave_up: str | None = None  # the permanent error that stopped everything
@@ -319,10 +321,11 @@ def up_in_process(settings: Settings, impls: list[str] | None = None, duration_s
 
 
 def up(settings: Settings, impls: list[str] | None = None, duration_s: float | None = None,
-       trainer: bool = True, source: str = "sim", input_path: Path | None = None) -> int:
+       trainer: bool = True, source: str = "sim", input_path: Path | None = None, fuse_arms: bool = False) -> int:
     stop = threading.Event()
     install_signal_handlers(stop)
-    with Supervisor(settings, impls, source=source, input_path=input_path, trainer=trainer) as sup:
+    with Supervisor(settings, impls, source=source, input_path=input_path, trainer=trainer,
+                    fuse_arms=fuse_arms) as sup:
         names = ", ".join(c.name for c in sup.children)
         print(f"sims up: {len(sup.children)} services ({names}) in namespace {settings.namespace!r}; Ctrl-C stops",
               file=sys.stderr)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 from rich import box
-from rich.console import Console, Group
+from rich.console import Console, Group, JustifyMethod
 from rich.live import Live
 from rich.table import Table
 from rich.text import Text
@@ -62,8 +62,9 @@ class View:
             self._row(parts[3], "/".join(parts[4:])).alive = alive
 
     def on_stats(self, s: Stats) -> None:
-        if s.service == "msf-arbiter" and isinstance(s.extra.get("estimator"), str):
-            self.driving = s.extra["estimator"]
+        estimator = s.extra.get("estimator")
+        if s.service == "msf-arbiter" and isinstance(estimator, str):
+            self.driving = estimator
             if self.driving != self.impl:  # switched (sims ctl arbiter): follow it
                 self.impl = self.driving
                 self.intent.clear()
@@ -105,7 +106,8 @@ class View:
             state = Text("alive", "green") if r.alive else Text("gone", "red")
             dropped = "-" if s is None else str(sum(s.dropped.values()))
             if wide:
-                why = "" if s is None or not s.dropped else " " + ", ".join(f"{k}={v}" for k, v in sorted(s.dropped.items()))
+                why = ("" if s is None or not s.dropped
+                       else " " + ", ".join(f"{k}={v}" for k, v in sorted(s.dropped.items())))
                 extra = "" if s is None else "  ".join(f"{k}={s.extra[k]}" for k in SHOWN_EXTRA
                                                        if s.extra.get(k) is not None)
                 t.add_row(r.service, r.instance, state, _num(r.rate_in, ".1f"), _num(r.rate_out, ".1f"),
@@ -137,11 +139,12 @@ class View:
 
 # the compact view fits 80 columns: the role instead of the instance (host and pid),
 # one drops total, one step time, what the service reports now in a few words
-COMPACT_COLUMNS = (("service", "left"), ("role", "left"), ("state", "left"), ("in/s", "right"),
-                   ("out/s", "right"), ("drops", "right"), ("p99", "right"), ("now", "left"))
-WIDE_COLUMNS = (("service", "left"), ("instance", "left"), ("state", "left"), ("in/s", "right"),
-                ("out/s", "right"), ("received (total)", "right"), ("dropped (total, by reason)", "right"),
-                ("step p50 µs", "right"), ("step p99 µs", "right"), ("reports", "left"))
+Columns = tuple[tuple[str, JustifyMethod], ...]
+COMPACT_COLUMNS: Columns = (("service", "left"), ("role", "left"), ("state", "left"), ("in/s", "right"),
+                            ("out/s", "right"), ("drops", "right"), ("p99", "right"), ("now", "left"))
+WIDE_COLUMNS: Columns = (("service", "left"), ("instance", "left"), ("state", "left"), ("in/s", "right"),
+                         ("out/s", "right"), ("received (total)", "right"), ("dropped (total, by reason)", "right"),
+                         ("step p50 µs", "right"), ("step p99 µs", "right"), ("reports", "left"))
 PIPELINE_ORDER = ("bridge", "feature-extractor", "intent-estimator", "msf-arbiter", "trainer")
 
 
@@ -157,8 +160,9 @@ def _now(s: Stats | None) -> str:
     if x.get("label") is not None:
         conf = x.get("confidence")
         return f"{x['label']} {float(conf):.2f}" if isinstance(conf, (int, float)) else str(x["label"])
-    if x.get("msf") is not None:
-        return f"msf {float(x['msf']):.3f}"
+    msf = x.get("msf")
+    if msf is not None:
+        return f"msf {float(msf):.3f}"
     if x.get("written") is not None:
         return f"{x['written']} msgs"
     if x.get("channels") is not None:

@@ -82,7 +82,7 @@ class Tap:
         for sub in self._subscribers:
             try:
                 sub.undeclare()
-            except Exception:  # already gone with its session: nothing left to release
+            except Exception:  # noqa: BLE001 - already gone with its session: nothing left to release
                 pass
         self._subscribers = []
 
@@ -94,7 +94,7 @@ def key_patterns(ns: str, given: list[str] | None) -> list[str]:
     for p in patterns:
         try:
             zenoh.KeyExpr(p)
-        except Exception as exc:  # zenoh raises its own ZError with the parser's message
+        except Exception as exc:  # noqa: BLE001 - zenoh raises its own ZError with the parser's message
             reason = str(exc).split(" at /")[0]  # without the Rust source location
             raise ConfigError(f"setting 'keys': {p!r} is not a key expression ({reason})") from None
     return patterns
@@ -108,7 +108,7 @@ def decode_any(key: str, payload: bytes) -> BaseModel | Any:
         return decode(payload, model)
     try:
         return msgpack.unpackb(payload, raw=False)
-    except Exception as exc:  # msgpack raises several unrelated types on bad bytes
+    except Exception as exc:  # noqa: BLE001 - msgpack raises several unrelated types on bad bytes
         raise DecodeError("msgpack", f"not a msgpack payload ({type(exc).__name__})") from None
 
 

@@ -49,7 +49,7 @@ class Bus:
             log = Path(self.tmp.name) / f"{len(self.procs)}-{argv[0]}.log"
         p = subprocess.Popen(
             [sys.executable, "-m", "sims", *argv, *self.args],
-            stdout=open(log, "wb"), stderr=subprocess.STDOUT,
+            stdout=open(log, "wb"), stderr=subprocess.STDOUT,  # noqa: SIM115 - the child's; Popen keeps a copy
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
         p.log = log  # type: ignore[attr-defined]

@@ -34,8 +34,8 @@ def _mutate_value(rng: random.Random, v):
 def _paths(obj, prefix=()):
     if isinstance(obj, dict):
         for k, v in obj.items():
-            yield prefix + (k,)
-            yield from _paths(v, prefix + (k,))
+            yield (*prefix, k)
+            yield from _paths(v, (*prefix, k))
 
 
 def _set(obj, path, value):
@@ -60,7 +60,7 @@ def payloads(valid: BaseModel, n: int, seed: int = 0, huge_every: int = 2000) ->
             data = rng.randbytes(rng.randrange(1, 64))
             try:
                 obj = msgpack.unpackb(data)
-            except Exception:
+            except Exception:  # noqa: BLE001 - whatever msgpack raises: bytes it cannot unpack
                 yield data, "msgpack"
                 continue
             yield data, ("type" if not isinstance(obj, dict) else "schema")

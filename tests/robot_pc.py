@@ -116,7 +116,7 @@ def dds(ros_type: str) -> str:
 def router() -> int:
     try:
         session = zenoh.open(config(ROUTER_CONFIG))
-    except Exception as exc:  # the real one: "Address already in use", then exit
+    except Exception as exc:  # noqa: BLE001 - the real one: "Address already in use", then exit
         print(f"rmw_zenohd: {exc}", file=sys.stderr, flush=True)
         return 1
     print(f"rmw_zenohd {session.info.zid()} listening on tcp/[::]:{ROUTER_PORT}", file=sys.stderr, flush=True)

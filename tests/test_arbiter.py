@@ -6,6 +6,7 @@ stale 0.25 s, dt_max 0.1 s, nominal dt 1/60 s. step = (W_min + c (W_max - W_min)
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -18,6 +19,13 @@ MS = 1_000_000
 
 
 def arb(**kw) -> MsfArbiter:
+    """One arm's ramp, emitted as it comes: no start-up join (``join_timeout_s=0``; the
+    join, the default, has its own tests below: ``join()``)."""
+    return MsfArbiter(RampParams(**{"join_timeout_s": 0.0, **kw}))
+
+
+def join(**kw) -> MsfArbiter:
+    """The arbiter as the service and the offline loop build it (the start-up join on)."""
     return MsfArbiter(RampParams(**kw))
 
 
@@ -467,7 +475,7 @@ def test_property_bounds_any_msf_init(events, init):
 @given(events_no_ticks)
 def test_property_rate_bounded_without_ticks(events):
     outs = _replay(events)
-    for prev, cur in zip(outs, outs[1:]):
+    for prev, cur in itertools.pairwise(outs):
         assert abs(cur.msf - prev.msf) <= BOUND + 1e-12
 
 
@@ -477,7 +485,7 @@ def test_property_rate_bounded_without_ticks(events):
          + [("tick", 300)])
 def test_property_rate_bounded_with_ticks(events):
     outs = _replay(events)
-    for prev, cur in zip(outs, outs[1:]):
+    for prev, cur in itertools.pairwise(outs):
         assert abs(cur.msf - prev.msf) <= BOUND + 1e-12
 
 
@@ -634,3 +642,159 @@ def test_property_bounds_under_restarts_jumps_and_sources(events):
         if o is not None:
             _in_bounds(o)
         assert math.isfinite(a.msf) and P.msf_min <= a.msf <= P.msf_max
+
+
+# ---------------------------------------------------------------- start-up join, late drops
+# Live, each arm's intents come on their own subscription: one arm's seq t can arrive
+# after the other's t+1. Offline (sims/offline.py) they come in step, left then right.
+
+PERIOD = 16_666_667
+LABELS = {"left": [COARSE, COARSE, FINE, NEUTRAL, COARSE, FINE, COARSE, COARSE],
+          "right": [FINE, NEUTRAL, COARSE, COARSE, FINE, FINE, NEUTRAL, COARSE]}
+
+
+def _deliver(a, order, now_of=lambda i, seq: i * MS):
+    """(arm, seq) in arrival order -> every output, in the order emitted."""
+    outs = []
+    for i, (arm, seq) in enumerate(order):
+        o = a.update(arm, seq, seq * PERIOD, LABELS[arm][seq % 8], 0.25 + 0.1 * (seq % 7), now_of(i, seq))
+        if o is not None:
+            outs.append(o)
+    return outs
+
+
+def _final(outs):
+    return {o.seq: (o.msf, o.msf_left, o.msf_right) for o in outs}
+
+
+IN_STEP = [(arm, s) for s in range(6) for arm in ("left", "right")]
+RACY = [("right", 0), ("right", 1), ("left", 0), ("left", 1), *IN_STEP[4:]]  # left's seq 0 after right's 1
+
+
+def test_without_the_join_an_arm_arriving_after_the_others_next_seq_changes_the_output():
+    """The mechanism of the flaky live-vs-offline mismatch at seq 0: with no wait for an
+    arm not heard yet, right's 0 and 1 go out alone. Before the fix, left's 0 then made
+    seq 0 go out again, after seq 1 and from seq 1's output (dt 0: it could not move), so
+    seq 0 differed from offline's (0.2 against 0.2083 here). Now it is dropped as late
+    (no seq goes out after a later one), but seq 0 still lacks left: hence the join."""
+    a = arb()
+    outs = _deliver(a, RACY)
+    assert [o.seq for o in outs][:3] == [0, 1, 1] and a.late == 1  # left's 0: no output
+    assert _final(outs)[0] != _final(_deliver(arb(), IN_STEP))[0]
+
+
+def test_at_start_up_the_first_output_waits_for_both_arms_so_arrival_order_does_not_matter():
+    in_step, racy = _deliver(join(), IN_STEP), _deliver(join(), RACY)
+    assert [o.seq for o in in_step] == [o.seq for o in racy] == list(range(6))  # one output a seq, in order
+    assert _final(racy) == _final(in_step)
+    # seq 0 includes both arms: left coarse at c 0.25 on its first sample (nominal dt)
+    assert in_step[0].msf_left == pytest.approx(0.2 + (0.05 + 0.25 * 0.45) / 60, abs=1e-12)
+    assert in_step[0].msf == pytest.approx(in_step[0].msf_left, abs=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.booleans(), min_size=40, max_size=40), st.integers(0, 3), st.integers(0, 3))
+def test_property_any_interleaving_of_the_two_arms_gives_the_in_step_trace(picks, first_left, first_right):
+    """Each arm's intents in seq order (an arm may start a few seqs late: its extractor
+    refused the first frames), the two arms interleaved in any way, nothing stale: the
+    outputs are the offline loop's, each seq once its arms are in, seqs never going back."""
+    n = 20
+    streams = {"left": [("left", s) for s in range(first_left, n)],
+               "right": [("right", s) for s in range(first_right, n)]}
+    first = {"left": first_left, "right": first_right}
+    in_step = [(arm, s) for s in range(n) for arm in ("left", "right") if s >= first[arm]]
+    order, pos = [], {"left": 0, "right": 0}
+    for pick in picks + [True] * n + [False] * n:
+        arm = "left" if pick else "right"
+        if pos[arm] < len(streams[arm]):
+            order.append(streams[arm][pos[arm]])
+            pos[arm] += 1
+    a = join()
+    outs = _deliver(a, order)
+    expected = _deliver(join(), in_step)
+    seqs = [o.seq for o in outs]
+    assert seqs == sorted(seqs) and seqs[0] == max(first_left, first_right)
+    assert _final(outs) == _final(expected)  # exactly: the same operations on the same values
+    assert a.late == 0 and a.rejected == 0
+
+
+def test_an_arm_never_heard_is_waited_for_at_most_the_stale_timeout_then_the_msf_fails_safe():
+    """Only the left arm (the right's estimator is down): no output for the stale timeout
+    (0.25 s) after left's first intent, then left alone votes; when left stops, fail-safe."""
+    a = join(msf_init=0.3)
+    outs = []
+    for k in range(30):  # 60 Hz on both clocks
+        t = k * PERIOD
+        o = a.update("left", k, t, COARSE, 1.0, t)
+        assert (o is None) == (t <= 250 * MS), k  # waiting for right, then not any more
+        assert a.tick(t) is None  # left is fresh: no fail-safe either, only the bounded wait
+        if o is not None:
+            outs.append(o)
+    assert outs[0].seq == 15 and outs[0].msf_right == 0.3  # 15 x 16.67 ms > 250 ms
+    # the first output from the applied MSF, one limited step (nominal dt); then on
+    assert outs[0].msf == pytest.approx(0.3 + 1.0 / 60, abs=1e-12) and outs[0].msf_left > outs[0].msf
+    assert all(0.2 <= o.msf <= 0.4 and not o.failsafe for o in outs)
+    # left stops: stale 0.25 s after its last intent, then the fail-safe ramp to msf_min
+    last = 29 * PERIOD
+    assert a.tick(last + 250 * MS) is None
+    now, fs = last + 260 * MS, []
+    while len(fs) < 60:
+        fs.append(a.tick(now))
+        now += 20 * MS
+    assert all(o.failsafe for o in fs) and fs[-1].msf == 0.2
+    assert [o.msf for o in fs] == sorted((o.msf for o in fs), reverse=True)
+
+
+def test_an_arm_that_sends_one_intent_and_stops_does_not_hold_the_output():
+    a = join(msf_init=0.4)
+    assert a.update("left", 0, 0, COARSE, 1.0, 0) is None  # waiting for right
+    assert a.tick(250 * MS) is None and a.next_tick_s(250 * MS, 0.02) == pytest.approx(0.001)
+    o = a.tick(260 * MS)  # left stale: fail-safe, as before any output
+    assert o is not None and o.failsafe and o.msf < 0.4
+
+
+def test_back_from_the_fail_safe_both_arms_join_again():
+    """Both arms stale (a stalled bridge), then back in the racy order: as in step."""
+    def run(order):
+        a = join()
+        _deliver(a, IN_STEP[:4])
+        a.tick(600 * MS)  # failing safe
+        return _deliver(a, order, now_of=lambda i, seq: 700 * MS + i * MS)
+
+    back = [(arm, s) for s in range(6, 10) for arm in ("left", "right")]
+    ahead = [("right", 6), ("right", 7), ("left", 6)]  # left's 6 after right's 7
+    racy = ahead + [x for x in back if x not in ahead]
+    in_step, late = run(back), run(racy)
+    assert [o.seq for o in late] == [6, 7, 8, 9] == [o.seq for o in in_step]
+    assert _final(late) == _final(in_step)
+    assert late[0].msf < 0.2 + 0.1  # from the fail-safe's MSF, rate-limited
+
+
+def test_an_intent_below_the_last_seq_emitted_moves_its_arm_but_its_output_is_dropped_as_late():
+    """Right joins after the join timed out, its first intent a seq left has already
+    emitted past: nothing goes out for it (no seq after a later one), counted ``late``;
+    right is fresh from then on, and left waits for it as usual."""
+    a = join(msf_init=0.3)
+    for k in range(21):
+        a.update("left", k, k * PERIOD, NEUTRAL, 1.0, k * PERIOD)
+    now = 20 * PERIOD + MS
+    assert a.update("right", 18, 18 * PERIOD, COARSE, 1.0, now) is None
+    assert a.late_drop and a.late == 1 and not a.refused and a.rejected == 0
+    assert a.arms["right"].msf == pytest.approx(0.3 + 0.5 / 60)  # its ramp moved
+    assert a.update("left", 21, 21 * PERIOD, NEUTRAL, 1.0, now) is None  # waits for right (fresh, at 18)
+    assert a.update("right", 19, 19 * PERIOD, COARSE, 1.0, now) is None and a.late == 2
+    o = a.update("right", 20, 20 * PERIOD, COARSE, 1.0, now)  # the last seq out: again, from its base
+    assert o is not None and o.seq == 20 and not a.late_drop and o.msf > 0.3
+    o = a.update("right", 21, 21 * PERIOD, COARSE, 1.0, now)
+    assert o is not None and o.seq == 21 and a.late == 2
+
+
+def test_a_source_restarting_its_count_is_not_a_late_drop():
+    a = join(seq_window=100)
+    for k in range(5):
+        for arm in ("left", "right"):
+            _coarse(a, 5000 + k, 10 * k, arm=arm)
+    o1 = _coarse(a, 0, 50, arm="right")  # the count restarted (both arms fresh)
+    o2 = _coarse(a, 0, 50, arm="left")
+    assert o1 is not None and o2 is not None and o2.seq == 0 and a.late == 0
+    assert _coarse(a, 1, 66, arm="left") is None and _coarse(a, 1, 66, arm="right").seq == 1

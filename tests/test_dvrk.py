@@ -3,6 +3,7 @@ sink, and the bridge process against a fake dVRK that speaks the real wire forma
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 import time
@@ -552,7 +553,7 @@ def test_rmw_zenoh_set_scale_deadband_rate_bounds_holds_readback(bus, tmp_path) 
             watch.serve(0.15)
             ramp = list(fake.set_scales)[1:]
             assert 3 <= len(ramp) <= 8, [s.value for s in ramp]  # 0.6 s at most 10 Hz
-            gaps = [b.attachment[1] - a.attachment[1] for a, b in zip(ramp, ramp[1:])]
+            gaps = [b.attachment[1] - a.attachment[1] for a, b in itertools.pairwise(ramp)]
             assert min(gaps) >= 0.095e9, gaps  # never faster than set_scale_rate_hz
             assert all(0.2 <= s.value <= 0.4 for s in ramp)
             assert ramp[-1].value == 0.4  # clamped to msf_max, reached exactly

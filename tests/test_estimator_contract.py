@@ -99,7 +99,7 @@ def test_speed_thresholds_come_from_its_own_section() -> None:
     assert speed.estimate(0.1, 0, 0)[1] == 0 and speed.estimate(0.3, 0, 0)[1] == 1 and speed.estimate(0.7, 0, 0)[1] == 2
     with pytest.raises(ConfigError, match=r"estimators\.speed.*0 <= a < b <= 1"):
         load_settings(estimators={"speed": {"thresholds": [0.6, 0.2]}})
-    with pytest.raises(ConfigError, match="estimators.nope"):
+    with pytest.raises(ConfigError, match=r"estimators\.nope"):
         load_settings(estimators={"nope": {}})
 
 

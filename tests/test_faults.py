@@ -4,6 +4,7 @@ recovers by itself within 2 s of the process (or router) being back."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import signal
@@ -287,7 +288,7 @@ def test_a_timer_that_returns_a_delay_sleeps_that_long(bus) -> None:
         node.every(0.02, slow)
         node.serve_until(time.time_ns() + 1.0e9)
     assert 3 <= len(calls) <= 5  # at 0, 0.3, 0.6, 0.9 s; at 0.02 s it would be about 50
-    gaps = [b - a for a, b in zip(calls, calls[1:])]
+    gaps = [b - a for a, b in itertools.pairwise(calls)]
     assert all(g >= 0.29 for g in gaps)
 
 

@@ -7,6 +7,7 @@ import json
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
@@ -223,7 +224,7 @@ def test_cli_errors_are_one_line(tmp_path) -> None:
         r = run_cli(*argv)
         assert r.returncode == 2, (argv, r.stderr)
         assert "Traceback" not in r.stderr, r.stderr
-        lines = [l for l in r.stderr.splitlines() if l.strip()]
+        lines = [line for line in r.stderr.splitlines() if line.strip()]
         assert len(lines) == 1 and needle in lines[0], (argv, r.stderr)
 
 
@@ -267,7 +268,7 @@ def test_up_restarts_a_crashed_service_and_stops_cleanly(bus) -> None:
         up.wait(timeout=6)
         assert up.returncode == 0
         for pid in kids:
-            assert not os.path.exists(f"/proc/{pid}") or "zombie" in open(f"/proc/{pid}/status").read().lower()
+            assert not os.path.exists(f"/proc/{pid}") or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
 
 
 def test_in_process_composition_gives_the_same_trace(bus, tmp_path) -> None:
@@ -288,5 +289,33 @@ def test_in_process_composition_gives_the_same_trace(bus, tmp_path) -> None:
     up.send_signal(signal.SIGINT)
     up.wait(timeout=15)
     assert up.returncode == 0, bus.output(up)
+    mismatched = [s for s in expected if abs(watch.msf.get(s, -1.0) - expected[s]) > 1e-12]
+    assert not mismatched, f"{len(mismatched)} seqs differ, first {mismatched[:5]}"
+
+
+def test_fused_arms_give_the_same_trace_and_each_arm_is_one_process(bus, tmp_path) -> None:
+    """``sims up --fuse-arms``: each arm's extractor and estimator in one process (one hop
+    fewer); the MSF trace is the offline one, and the bus sees each service as before."""
+    recording = tmp_path / "run.mcap"
+    assert run_cli("sim", "--duration", "6", "--seed", "5", "--out", str(recording)).returncode == 0
+    offline = tmp_path / "offline.csv"
+    assert run_cli("offline", str(recording), "--out", str(offline), *SAME).returncode == 0
+    expected = read_trace(offline)
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        features: set[str] = set()
+        node.subscribe(keys.features(node.ns, "*"), Features, lambda f: features.add(f.arm))
+        watch.serve(0.5)
+        up = bus.start("up", "--fuse-arms", "--no-trainer", "--source", "replay", "--input", str(recording), *SAME)
+        assert watch.wait_for(lambda: len(watch.msf) >= len(expected), 60), (len(watch.msf), len(expected))
+        watch.wait_for(lambda: len(watch.stats) >= 7, 5)
+        pid = {k: s.instance.rsplit("-", 1)[-1] for k, s in watch.stats.items()}
+        arm = {a: {pid[k] for k in pid if k.split("/")[1].startswith(a + "-")
+                   and k.split("/")[0] in ("feature-extractor", "intent-estimator")} for a in ("left", "right")}
+    up.send_signal(signal.SIGINT)
+    up.wait(timeout=15)
+    assert up.returncode == 0, bus.output(up)
+    assert features == {"left", "right"}  # the features still on the bus, for the trainer and monitors
+    assert all(len(p) == 1 for p in arm.values()) and arm["left"] != arm["right"], (arm, sorted(watch.stats))
     mismatched = [s for s in expected if abs(watch.msf.get(s, -1.0) - expected[s]) > 1e-12]
     assert not mismatched, f"{len(mismatched)} seqs differ, first {mismatched[:5]}"

@@ -56,7 +56,7 @@ class Host:
         self.procs: list[subprocess.Popen] = []
 
     def start(self, *argv: str, stdin: bool = False, log: Path | None = None) -> subprocess.Popen:
-        out = open(log, "wb") if log is not None else subprocess.PIPE
+        out = open(log, "wb") if log is not None else subprocess.PIPE  # noqa: SIM115 - the child's log
         p = subprocess.Popen(["ip", "netns", "exec", self.name, *argv], cwd=REPO, stdout=out,
                              stderr=subprocess.STDOUT if log is not None else subprocess.PIPE,
                              stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,

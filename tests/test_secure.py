@@ -84,7 +84,7 @@ class Lab:
         return ["--secure", str(self.certs), "--connect", self.endpoint, "--namespace", NS]
 
     def start(self, *argv: str) -> subprocess.Popen:
-        log = open(self.tmp / f"{len(self.procs)}-{argv[0]}.log", "wb")
+        log = open(self.tmp / f"{len(self.procs)}-{argv[0]}.log", "wb")  # noqa: SIM115 - the child's log
         p = subprocess.Popen([sys.executable, "-m", "sims", *argv], stdout=log, stderr=subprocess.STDOUT,
                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self.procs.append(p)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
@@ -18,8 +19,8 @@ ARMS = ("left", "right")
 
 def stream(seed: int = 0, rate_hz: float = 60.0, seconds: float = 120.0, msf: float = 0.3) -> Iterator[KinematicsFrame]:
     sim = SimSurgeon(seed=seed, rate_hz=rate_hz)
-    for k in range(int(round(seconds * rate_hz))):
-        yield sim.step(msf, k, int(round((k + 1) * 1e9 / rate_hz)))
+    for k in range(round(seconds * rate_hz)):
+        yield sim.step(msf, k, round((k + 1) * 1e9 / rate_hz))
 
 
 def run(seed: int = 0, rate_hz: float = 60.0, seconds: float = 120.0, msf: float = 0.3) -> list[KinematicsFrame]:
@@ -62,7 +63,7 @@ def test_frames_are_valid_messages(frames60: list[KinematicsFrame]) -> None:
     for k, f in enumerate(frames60[:200]):
         again = KinematicsFrame.model_validate(f.model_dump())
         assert again == f
-        assert f.header.seq == k and f.header.stamp_ns == int(round((k + 1) * 1e9 / 60.0))
+        assert f.header.seq == k and f.header.stamp_ns == round((k + 1) * 1e9 / 60.0)
         assert f.stale is False and f.clutch == (f.phase == "clutch")
         for name in ARMS:
             arm = f.arm(name)
@@ -76,8 +77,8 @@ def test_frames_are_valid_messages(frames60: list[KinematicsFrame]) -> None:
 def test_every_phase_appears_within_120s(frames60: list[KinematicsFrame]) -> None:
     assert {f.phase for f in frames60} == {"fine", "neutral", "coarse", "clutch"}
     durations = defaultdict(list)
-    segs = segments(frames60, 60.0) + [("end", 120.0)]
-    for (phase, t0), (_, t1) in zip(segs, segs[1:]):
+    segs = [*segments(frames60, 60.0), ("end", 120.0)]
+    for (phase, t0), (_, t1) in itertools.pairwise(segs):
         durations[phase].append(t1 - t0)
     for phase in ("fine", "neutral", "coarse"):
         assert len(durations[phase]) >= 5
@@ -105,7 +106,7 @@ def test_leaders_stay_in_workspace(seed: int) -> None:
 def test_follower_moves_by_msf_times_leader(msf: float) -> None:
     frames = run(seed=3, seconds=60.0, msf=msf)
     clutched = clutch_motion = 0
-    for prev, cur in zip(frames, frames[1:]):
+    for prev, cur in itertools.pairwise(frames):
         for name in ARMS:
             lp, lc = prev.arm(name).leader, cur.arm(name).leader
             fp, fc = prev.arm(name).follower, cur.arm(name).follower
@@ -131,7 +132,7 @@ def test_velocity_is_derivative_of_position(rate_hz: float) -> None:
     frames = [sim.step(0.3, k, k) for k in range(int(seconds * rate_hz))]
     tol = 2e-3 if rate_hz < 100 else 1e-5  # trapezoid rule error, O(dt^2 * jerk)
     worst = 0.0
-    for a, b in zip(frames, frames[1:]):
+    for a, b in itertools.pairwise(frames):
         for name in ARMS:
             fd = np.subtract(b.arm(name).leader.position, a.arm(name).leader.position) / dt
             mid = (np.add(a.arm(name).leader.velocity, b.arm(name).leader.velocity)) / 2
@@ -139,7 +140,7 @@ def test_velocity_is_derivative_of_position(rate_hz: float) -> None:
     assert worst < tol
     # with tremor: within the tremor's velocity (< 1 cm/s)
     frames = run(seed=5, rate_hz=rate_hz, seconds=seconds)
-    for a, b in zip(frames, frames[1:]):
+    for a, b in itertools.pairwise(frames):
         for name in ARMS:
             fd = np.subtract(b.arm(name).leader.position, a.arm(name).leader.position) / dt
             mid = (np.add(a.arm(name).leader.velocity, b.arm(name).leader.velocity)) / 2

@@ -56,7 +56,7 @@ def test_a_restarted_bridge_is_back_to_fresh_scales_within_2s(bus) -> None:
         back = new_instance(watch, "bridge", before)
         assert watch.wait_for(lambda: _fresh_after(watch, back) is not None, 5), "fresh scales from the new bridge"
         assert _fresh_after(watch, back) - back < RECOVERY_S
-        new = [s for k, s in watch.stats.items() if k.startswith("bridge/") and k not in before][0]
+        new = next(s for k, s in watch.stats.items() if k.startswith("bridge/") and k not in before)
         assert new.extra.get("source") not in (None, old_source)  # a new identity
         in_bounds(watch)
         up.send_signal(signal.SIGINT)

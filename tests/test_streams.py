@@ -105,7 +105,7 @@ def test_extractor_restart_starts_the_f3_window_afresh():
         _extract(ex, _frame(k, k / 60, lv=(0.1, 0, 0), rv=(0, 0, 0), source="a"))
     # a new source after a 0.3 s silence, both arms at 0.1: with the old window f3 would
     # be 5 * 0.1 / (5 * 0.1 + 0.2) = 0.714; afresh it is 0 / (0.2 + eps) = 0
-    f1, f2, f3 = _extract(ex, _frame(0, 5 / 60 + 0.3, lv=(0.1, 0, 0), rv=(0.1, 0, 0), source="b"))
+    _, _, f3 = _extract(ex, _frame(0, 5 / 60 + 0.3, lv=(0.1, 0, 0), rv=(0.1, 0, 0), source="b"))
     assert f3 == pytest.approx(0.0, abs=1e-9)
     assert ex.starts == 2
 

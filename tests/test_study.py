@@ -118,7 +118,7 @@ def test_operator_completes_every_task_under_every_condition(task_name, config, 
     for person in people:
         for cond in conditions:
             for seed in (0, 1):
-                trial, trace = runner.run_trial(task, person, cond, config, np.random.default_rng([seed, person.index]))
+                trial, _ = runner.run_trial(task, person, cond, config, np.random.default_rng([seed, person.index]))
                 assert trial.completed, (task_name, cond.name, person.index, seed)
                 assert trial.time_s < config.study.max_trial_s
                 assert trial.msj is not None and math.isfinite(trial.msj)
@@ -130,7 +130,7 @@ def test_sims_msf_stays_within_bounds_and_moves(config, conditions) -> None:
     s = sims_cond.settings
     task = build_task("peg_transfer", config)
     person = runner.participants(config)[1]
-    trial, trace = runner.run_trial(task, person, sims_cond, config, np.random.default_rng(3))
+    _, trace = runner.run_trial(task, person, sims_cond, config, np.random.default_rng(3))
     assert np.all(np.isfinite(trace.msf))
     assert trace.msf.min() >= s.msf_min - 1e-12 and trace.msf.max() <= s.msf_max + 1e-12
     assert trace.msf.max() - trace.msf.min() > 0.1  # it adapts, it is not stuck at a bound
@@ -172,11 +172,11 @@ def test_order_is_randomised_per_participant_and_complete(config, conditions) ->
 def test_bad_study_config_is_one_clear_error(tmp_path: Path, settings, config) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[operator]\nfitts_a_s = [0.3, 0.1]\n")
-    with pytest.raises(ConfigError, match="operator.fitts_a_s"):
+    with pytest.raises(ConfigError, match=r"operator\.fitts_a_s"):
         load_study_config(bad)
     with pytest.raises(ConfigError, match="not found"):
         load_study_config(tmp_path / "missing.toml")
-    with pytest.raises(ConfigError, match="fixed MSF 0.5"):
+    with pytest.raises(ConfigError, match=r"fixed MSF 0\.5"):
         runner.fixed_condition("fixed 0.5", settings, 0.5)
     with pytest.raises(ConfigError, match="NAME=SETTINGS_FILE"):
         runner.parse_condition("nofile")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from rich.console import Console
 
 from sims.messages import Header, Intent, Scale, Stats
@@ -39,7 +41,7 @@ def view_of(n_extra: int = 0) -> View:
 
 
 def shown(view: View, width: int, height: int | None, wide: bool = False) -> list[str]:
-    console = Console(width=width, record=True, file=open("/dev/null", "w"))
+    console = Console(width=width, record=True, file=open(os.devnull, "w"))  # noqa: SIM115 - the console's, for its life
     console.print(view.render(NS, wide, height))
     return console.export_text().rstrip("\n").splitlines()
 

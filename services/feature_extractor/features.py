@@ -24,9 +24,13 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from sims.messages import Features, KinematicsFrame, Side
+from sims.messages import Arm, Features, KinematicsFrame, Side
 from sims.streams import NEXT, RESTART, StreamGate
+
+if TYPE_CHECKING:
+    from sims.config import Settings
 
 EPS = 1e-9
 KINEMATICS_LIMIT = 1e3  # |x| of any position (m), rotation entry or velocity (m/s)
@@ -95,7 +99,7 @@ class _Velocity:
 class FeatureExtractor:
     """Features of one arm from a stream of kinematics frames (both arms needed for f3)."""
 
-    def __init__(self, arm: str, params: FeatureParams | None = None) -> None:
+    def __init__(self, arm: Arm, params: FeatureParams | None = None) -> None:
         self.arm = arm
         self.params = params or FeatureParams()
         self.gate = StreamGate(self.params.stale_timeout_s, self.params.seq_window)
@@ -158,7 +162,7 @@ class FeatureExtractor:
         return Features.model_construct(header=frame.header, arm=self.arm, f1=f1, f2=f2, f3=f3)
 
     @classmethod
-    def from_settings(cls, arm: str, settings) -> FeatureExtractor:  # noqa: ANN001
+    def from_settings(cls, arm: Arm, settings: Settings) -> FeatureExtractor:
         return cls(
             arm,
             FeatureParams(

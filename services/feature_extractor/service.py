@@ -11,7 +11,7 @@ import logging
 
 from sims import keys
 from sims.config import Settings
-from sims.messages import Features, KinematicsFrame
+from sims.messages import Arm, Features, KinematicsFrame
 from sims.runtime import Composition, Node
 from sims.service import Service, serve
 from sims.services.feature_extractor.features import FeatureExtractor
@@ -23,7 +23,7 @@ log = logging.getLogger("sims.extractor")
 class ExtractorService(Service):
     name = "feature-extractor"
 
-    def __init__(self, settings: Settings, arm: str) -> None:
+    def __init__(self, settings: Settings, arm: Arm) -> None:
         super().__init__()
         self.arm = arm
         self.extractor = FeatureExtractor.from_settings(arm, settings)
@@ -48,5 +48,5 @@ class ExtractorService(Service):
         return self.extractor.step(frame)
 
 
-def main(settings: Settings, arm: str, duration_s: float | None = None, composition: Composition | None = None) -> None:
+def main(settings: Settings, arm: Arm, duration_s: float | None = None, composition: Composition | None = None) -> None:
     serve(ExtractorService(settings, arm), settings, duration_s, composition)

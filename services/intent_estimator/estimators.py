@@ -6,14 +6,19 @@ registry are the core's (sims/estimators.py); each is registered in pyproject.to
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, cast
+
 from pydantic import BaseModel, ConfigDict, model_validator
 
 from sims import profiles
 from sims.errors import ConfigError, ModelRejected
-from sims.estimators import IntentEstimator, available, create, options  # noqa: F401  (the registry, as before)
+from sims.estimators import Estimate, IntentEstimator, available, create, options  # noqa: F401  (the registry, as before)
 from sims.messages import FcmModel
 from sims.model import load_model, validate_model
 from sims.services.intent_estimator.fcm import fuse, memberships
+
+if TYPE_CHECKING:
+    from sims.config import Settings
 
 
 class FcmEstimator(IntentEstimator):
@@ -21,7 +26,8 @@ class FcmEstimator(IntentEstimator):
 
     name = "fcm"
 
-    def __init__(self, model: FcmModel, m: float | None = None, weights=None) -> None:  # noqa: ANN001
+    def __init__(self, model: FcmModel, m: float | None = None,
+                 weights: tuple[float, float, float] | None = None) -> None:
         self._m_override, self._w_override = m, weights
         if m is not None or weights is not None:
             # the model as used, overrides included, is held to the one definition
@@ -29,11 +35,12 @@ class FcmEstimator(IntentEstimator):
                                     "weights": model.weights if weights is None else tuple(weights)})
         self.model = model
         self.m = model.m
-        self.weights = tuple(model.weights)
+        w = model.weights
+        self.weights = (w[0], w[1], w[2])
         self.model_version = model.version
         self._c = (model.centers["f1"], model.centers["f2"], model.centers["f3"])
 
-    def estimate(self, f1: float, f2: float, f3: float):  # noqa: ANN201
+    def estimate(self, f1: float, f2: float, f3: float) -> Estimate:
         c1, c2, c3 = self._c
         m = self.m
         u = (memberships(f1, c1, m), memberships(f2, c2, m), memberships(f3, c3, m))
@@ -44,7 +51,7 @@ class FcmEstimator(IntentEstimator):
         return FcmEstimator(model, m=self._m_override, weights=self._w_override)
 
     @classmethod
-    def from_settings(cls, settings, arm: str | None = None) -> FcmEstimator:  # noqa: ANN001
+    def from_settings(cls, settings: Settings, arm: str | None = None) -> FcmEstimator:
         model = None
         if settings.profile_dir is not None:
             model = profiles.latest(settings.profile_dir, arm or "both")
@@ -81,7 +88,7 @@ class SpeedThresholdEstimator(IntentEstimator):
     def __init__(self, thresholds: tuple[float, float] = (0.1, 0.5)) -> None:
         self.thresholds = thresholds
 
-    def estimate(self, f1: float, f2: float, f3: float):  # noqa: ANN201
+    def estimate(self, f1: float, f2: float, f3: float) -> Estimate:
         a, b = self.thresholds
         label = 0 if f1 < a else (1 if f1 < b else 2)
         scores = [0.0, 0.0, 0.0]
@@ -89,8 +96,8 @@ class SpeedThresholdEstimator(IntentEstimator):
         return (scores[0], scores[1], scores[2]), label, 1.0
 
     @classmethod
-    def from_settings(cls, settings, arm: str | None = None) -> SpeedThresholdEstimator:  # noqa: ANN001
-        return cls(options(settings, cls.name).thresholds)
+    def from_settings(cls, settings: Settings, arm: str | None = None) -> SpeedThresholdEstimator:
+        return cls(cast(SpeedOptions, options(settings, cls.name)).thresholds)
 
 
 class FixedEstimator(IntentEstimator):
@@ -98,5 +105,5 @@ class FixedEstimator(IntentEstimator):
 
     name = "fixed"
 
-    def estimate(self, f1: float, f2: float, f3: float):  # noqa: ANN201
+    def estimate(self, f1: float, f2: float, f3: float) -> Estimate:
         return (0.0, 1.0, 0.0), 1, 1.0

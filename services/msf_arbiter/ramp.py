@@ -42,10 +42,14 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from sims.estimators import available
 from sims.messages import SCHEMA_VERSION, Header, Scale
 from sims.streams import OUT_OF_ORDER, RESTART, SECOND_SOURCE, SEQ_JUMP, SourceGate, seq_verdict
+
+if TYPE_CHECKING:
+    from sims.config import Settings
 
 ARMS = ("left", "right")
 log = logging.getLogger("sims.arbiter")
@@ -67,9 +71,13 @@ class RampParams:
     dt_max_s: float = 0.1
     nominal_dt_s: float = 1.0 / 60.0
     seq_window: int = 1000
+    # start-up: how long the first output waits for an arm not heard yet; None: the
+    # stale timeout (and never longer); 0: no wait, each arm's intents out as they come,
+    # so arrival order can change the trace (for tests of one arm's ramp)
+    join_timeout_s: float | None = None
 
     @classmethod
-    def from_settings(cls, s) -> RampParams:  # noqa: ANN001
+    def from_settings(cls, s: Settings) -> RampParams:
         return cls(
             msf_min=s.msf_min,
             msf_max=s.msf_max,
@@ -127,6 +135,8 @@ class MsfArbiter:
         p = self.params
         self.arms = {a: _Arm(p.msf_init) for a in ARMS}
         self._stale_ns = p.stale_timeout_s * 1e9
+        join_s = p.stale_timeout_s if p.join_timeout_s is None else min(p.join_timeout_s, p.stale_timeout_s)
+        self._join_ns = max(join_s, 0.0) * 1e9
         self.msf = p.msf_init
         self._out_stamp_ns: int | None = None
         self._out_seen_ns: int | None = None
@@ -161,7 +171,9 @@ class MsfArbiter:
 
     def update(self, arm: str, seq: int, stamp_ns: int, label: int, confidence: float, now_ns: int,
                source: str = "") -> Output | None:
-        """Apply one intent; return the new output once every fresh arm has reached ``seq``."""
+        """Apply one intent; return the new output once every fresh arm has reached ``seq``
+        (at start-up: once every arm has, or the join timed out), unless ``seq`` is below
+        the last one emitted (``late_drop``)."""
         p = self.params
         self.refused = self.late_drop = False
         state = self.arms.get(arm)
@@ -193,7 +205,7 @@ class MsfArbiter:
             # before any output of the episode: every arm afresh, from the applied MSF
             self._base = (-1, self._out_stamp_ns, self.msf)
             self._last_seq = -1
-            self._joining_ns = now_ns
+            self._joining_ns = now_ns if self._join_ns > 0 else None
         if not fresh:
             # an arm coming back after going stale (or after its source restarted its
             # count) starts afresh: its seqs anew, and from what was applied before this
@@ -217,9 +229,10 @@ class MsfArbiter:
             self.sources.seen_ns = now_ns  # the followed source is fresh while an arm is
         state.history.append((seq, state.msf))
         for other in self.arms.values():
-            if other is not state and other.seq < seq and other.seen_ns is not None and now_ns - other.seen_ns <= stale_ns:
+            if (other is not state and other.seq < seq and other.seen_ns is not None
+                    and now_ns - other.seen_ns <= stale_ns):
                 return None  # a fresh arm has not reached this seq yet
-        if self._joining_ns is not None and now_ns - self._joining_ns <= stale_ns:
+        if self._joining_ns is not None and now_ns - self._joining_ns <= self._join_ns:
             # start-up: the first output waits until every arm has an MSF at this seq
             # (fresh, and heard at or before it), for at most the stale timeout
             for other in self.arms.values():
@@ -240,6 +253,8 @@ class MsfArbiter:
         for a, m in ((self.arms["left"], left), (self.arms["right"], right)):
             if m is not None and a.seen_ns is not None and now_ns - a.seen_ns <= stale_ns:
                 target = m if target is None else max(target, m)
+        # the arm that called (update) has its MSF at seq and is fresh: there is a target
+        assert target is not None
         if seq != self._base[0]:
             self._base = (seq, self._out_stamp_ns, self.msf)
         _, prev_stamp_ns, prev_msf = self._base
@@ -271,7 +286,8 @@ class MsfArbiter:
             return None
         # ramp from when the last arm went stale (or the last output), one bounded step a tick
         seen = [a.seen_ns for a in self.arms.values() if a.seen_ns is not None]
-        marks = [t for t in (self._out_seen_ns, max(seen) + round(p.stale_timeout_s * 1e9) if seen else None) if t is not None]
+        went_stale_ns = max(seen) + round(p.stale_timeout_s * 1e9) if seen else None
+        marks = [t for t in (self._out_seen_ns, went_stale_ns) if t is not None]
         last = max(marks) if marks else now_ns
         dt = min(max((now_ns - last) * 1e-9, 0.0), p.dt_max_s)
         self.msf = self._clamp(self.msf - p.failsafe_rate * dt)

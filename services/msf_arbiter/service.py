@@ -9,11 +9,14 @@ JSON request ``{"estimator": NAME}``; an unknown name is answered with an error)
 
 An intent whose payload names the other arm is dropped (``wrong_arm``); what the seq
 and source rule refuses is dropped under its reason (``second_source``, ``seq_jump``,
-``out_of_order``); a second source is also logged, once, in one line.
+``out_of_order``); a second source is also logged, once, in one line. An intent for a
+seq below the last one emitted moves its arm's ramp, but its output is dropped
+(``late``: the arbiter never emits a seq after a later one).
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import time
@@ -21,7 +24,7 @@ import time
 from sims import keys
 from sims.bus import Query
 from sims.config import Settings
-from sims.messages import ARMS, Intent
+from sims.messages import ARMS, Arm, Intent
 from sims.runtime import Composition, Node, Percentiles
 from sims.service import Service, serve
 from sims.services.msf_arbiter.ramp import EstimatorChoice, MsfArbiter, Output, RampParams, to_scale
@@ -51,11 +54,11 @@ class ArbiterService(Service):
     def wire(self, node: Node) -> None:
         self.node = node
         for arm in ARMS:
-            node.handle(keys.intent_any_impl(self.ns, arm), Intent, lambda i, rx, arm=arm: self.on_intent(arm, i, rx))
+            node.handle(keys.intent_any_impl(self.ns, arm), Intent, functools.partial(self.on_intent, arm))
         node.queryable(self.ctl_key, self.on_ctl)
         node.every(self.tick_s, self.failsafe)
 
-    def on_intent(self, arm: str, intent: Intent, rx_ns: int) -> None:
+    def on_intent(self, arm: Arm, intent: Intent, rx_ns: int) -> None:
         if intent.arm != arm:
             self.dropped["wrong_arm"] += 1  # the payload must say what its key says
             return
@@ -69,6 +72,8 @@ class ArbiterService(Service):
             self.dropped[self.arbiter.reason or "rejected"] += 1
             if self.arbiter.reason == SECOND_SOURCE:
                 announce_second_source(log, self.name, self.ns, self.arbiter.sources, h.source)
+        elif out is None and self.arbiter.late_drop:
+            self.dropped["late"] += 1
         self.publish(out)
 
     def failsafe(self, now_ns: int | None = None) -> float:

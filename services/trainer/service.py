@@ -13,6 +13,7 @@ buffer, so one sequence never mixes two sources.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -24,7 +25,7 @@ from sims.bus import Query
 from sims.codec import encode
 from sims.config import Settings
 from sims.errors import ModelRejected
-from sims.messages import FcmModel, Features, Header, ModelUpdate
+from sims.messages import Arm, FcmModel, Features, Header, ModelUpdate
 from sims.runtime import Composition, Node, background_priority
 from sims.service import Service, serve
 from sims.services.trainer.fit import refit
@@ -48,10 +49,10 @@ class TrainerService(Service):
     def wire(self, node: Node) -> None:
         self.node = node
         for arm in self.arms:
-            node.handle(keys.features(node.ns, arm), Features, lambda f, rx, arm=arm: self.on_features(arm, f, rx))
-            node.queryable(keys.model(node.ns, arm), lambda q, arm=arm: self.on_query(arm, q))
+            node.handle(keys.features(node.ns, arm), Features, functools.partial(self.on_features, arm))
+            node.queryable(keys.model(node.ns, arm), functools.partial(self.on_query, arm))
 
-    def on_features(self, arm: str, f: Features, rx_ns: int) -> None:
+    def on_features(self, arm: Arm, f: Features, rx_ns: int) -> None:
         a = self.arms[arm]
         if f.arm != arm:
             self.dropped["wrong_arm"] += 1  # the payload must say what its key says
@@ -97,7 +98,7 @@ class TrainerService(Service):
         self.node.publish(keys.model(self.node.ns, a.arm), self.update(a.arm, result))
         log.info("trainer: %s model v%d published", a.arm, result.version)
 
-    def on_query(self, arm: str, query: Query) -> None:  # on the bus's thread
+    def on_query(self, arm: Arm, query: Query) -> None:  # on the bus's thread
         model = self.arms[arm].answer(query.payload)
         if model is None:
             query.reply_err('expected {"after": VERSION} of a version this trainer has a successor for')

@@ -40,6 +40,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from sims.runtime import percentile
+
 RATES = (60.0, 100.0, 1000.0)
 MODES = ("processes", "in_process")
 SECONDS = {60.0: 10.0, 100.0: 8.0, 1000.0: 6.0}
@@ -48,8 +50,6 @@ SCALE_SECONDS = 8.0
 
 
 def _pct(values: list[float], q: float) -> float:
-    from sims.runtime import percentile
-
     p = percentile(values, q)
     return float("nan") if p is None else p
 
@@ -83,7 +83,7 @@ def _version(package: str) -> str | None:
 def machine() -> dict:
     cpu = platform.processor() or platform.machine()
     try:
-        for line in open("/proc/cpuinfo"):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
                 cpu = line.split(":", 1)[1].strip()
                 break
@@ -149,7 +149,8 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
             bar.update(task, description=text)
             if not console.is_terminal:  # no live bar in a log: a line per step, with what is left
                 t = bar.tasks[0]
-                left = (t.total - t.completed) * (time.monotonic() - t0) / t.completed if t.completed else None
+                total, done = t.total, t.completed
+                left = (total - done) * (time.monotonic() - t0) / done if done and total is not None else None
                 console.print(f"{text} ..." + (f" (about {left / 60:.0f} min left)" if left else ""))
 
         def done(name: str) -> None:

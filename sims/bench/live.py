@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -50,12 +51,12 @@ def _frames(rate_hz: float, n: int) -> list[KinematicsFrame]:
 
 
 def _proc_cpu(pid: int) -> float:
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / TICKS  # utime + stime, seconds
 
 
 def _proc_rss_mb(pid: int) -> float:
-    for line in open(f"/proc/{pid}/status"):
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
@@ -149,8 +150,10 @@ class Bench:
             cpu_pids: dict[str, int] | None = None) -> Result:
         got: list[tuple[int, bytes]] = []
         # stamped on Zenoh's own thread, the moment the scale arrives (no Python hand-off)
-        session.declare_subscriber(out_key, zenoh.handlers.Callback(
-            lambda s: got.append((time.time_ns(), s.payload.to_bytes())), indirect=False))
+        def arrived(s: zenoh.Sample) -> None:
+            got.append((time.time_ns(), s.payload.to_bytes()))
+
+        session.declare_subscriber(out_key, zenoh.handlers.Callback(arrived, indirect=False))
         pub = session.declare_publisher(in_key, express=True)
         end = time.monotonic() + 60
         while not ready(session):
@@ -165,11 +168,17 @@ class Bench:
         return Result(self.rate_hz, "", latencies, sent, received, cpu)
 
 
-def pipeline(mode: str, rate_hz: float, seconds: float, port: int) -> Result:
+def pipeline(mode: str, rate_hz: float, seconds: float, port: int, fuse_arms: bool = False) -> Result:
+    """The pipeline's services as processes or in one; ``fuse_arms``: as processes, each
+    arm's extractor and estimator in one (``sims up --fuse-arms``: one hop fewer per arm;
+    in one process it changes nothing). Ready when every service's token is on the bus."""
     b = Bench(port, rate_hz)
     services = instances(b.settings, source="none")  # sims up's, but the bridge: the bench is the source
     sims = [sys.executable, "-m", "sims"]
-    if mode == "processes":
+    if mode == "processes" and fuse_arms:
+        argvs = {i.name: [*sims, "run", *i.argv(), *b.args]
+                 for i in instances(b.settings, source="none", fuse_arms=True)}
+    elif mode == "processes":
         argvs = {i.name: [*sims, "run", *i.argv(), *b.args] for i in services}
     else:
         argvs = {f"in-process ({len(services)} services)": [*sims, "up", "--in-process", "--no-trainer",
@@ -200,7 +209,7 @@ def floor(mode: str, rate_hz: float, seconds: float, port: int, topology: str = 
     if mode == "processes":
         argvs = {f"{label} {i + 1} (floor)": [*argv, *edges] for i, edges in enumerate(services)}
     else:
-        argvs = {f"{label}s, one process (floor)": [*argv, *sum(services, [])]}
+        argvs = {f"{label}s, one process (floor)": [*argv, *(edge for edges in services for edge in edges)]}
     return b.measure(mode, argvs, f"bench{port}/*/alive", len(services), key_in, key_out, seconds)
 
 

@@ -5,15 +5,17 @@ from __future__ import annotations
 
 import statistics
 import time
+from typing import cast
 
 import numpy as np
 import skfuzzy
 
 from sims.config import load_settings
-from sims.messages import ARMS, KinematicsFrame
+from sims.estimators import Estimate, IntentEstimator
+from sims.messages import ARMS, FcmModel, KinematicsFrame, Vec3
+from sims.model import load_model
 from sims.offline import Pipeline, closed_loop_sim
-from sims.services.intent_estimator.estimators import IntentEstimator
-from sims.services.intent_estimator.fcm import fuse, load_model
+from sims.services.intent_estimator.fcm import fuse
 
 
 class NaiveFcmEstimator(IntentEstimator):
@@ -22,17 +24,17 @@ class NaiveFcmEstimator(IntentEstimator):
 
     name = "naive-fcm"
 
-    def __init__(self, model) -> None:  # noqa: ANN001
+    def __init__(self, model: FcmModel) -> None:
         self.model = model
         self.model_version = model.version
         self._c = [np.asarray(model.centers[f], dtype=float).reshape(3, 1) for f in ("f1", "f2", "f3")]
 
-    def estimate(self, f1: float, f2: float, f3: float):  # noqa: ANN201
+    def estimate(self, f1: float, f2: float, f3: float) -> Estimate:
         u = []
         for x, c in zip((f1, f2, f3), self._c):
             um = skfuzzy.cluster.cmeans_predict(np.array([[x]]), c, self.model.m, error=1e-9, maxiter=2, seed=0)[0]
             u.append(tuple(float(v) for v in um[:, 0]))
-        return fuse(tuple(u), self.model.weights)
+        return fuse(cast("tuple[Vec3, Vec3, Vec3]", tuple(u)), self.model.weights)  # three features, three clusters
 
 
 def frames(seconds: float = 120.0) -> list[KinematicsFrame]:

@@ -18,8 +18,10 @@ that the bench records the reason instead of the figure.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
+import select
 import shutil
 import signal
 import subprocess
@@ -84,7 +86,9 @@ def _cyclone():  # noqa: ANN202 - the binding, imported only when a Cyclone peer
 
     # built so, not with a class statement: this module's annotations are strings, which
     # the binding resolves as names of this module
-    Blob = dataclass(type("Blob", (IdlStruct,), {"__annotations__": {"data": sequence[uint8]}}, typename="sims_bench::Blob"))
+    # (cyclonedds' sequence is subscripted at run time; its own types say it cannot be)
+    fields = {"data": sequence[uint8]}  # type: ignore[misc]
+    Blob: type = dataclass(type("Blob", (IdlStruct,), {"__annotations__": fields}, typename="sims_bench::Blob"))
 
     # a writer blocks (reliable, keep-all) while its readers are behind: as long as 10 s
     # before it fails, so that a slow moment on a shared machine delays, not ends, a run
@@ -104,7 +108,7 @@ def cyclone_relays(domain: int, hops: list[str], stop: threading.Event) -> list:
 
     dp = DomainParticipant(domain)
     keep: list = [dp]
-    pairs = list(zip(hops, hops[1:]))
+    pairs = list(itertools.pairwise(hops))
     for a, b in pairs:
         if len(pairs) > 1:
             dp = DomainParticipant(domain)
@@ -151,7 +155,7 @@ def cyclone(mode: str, rate_hz: float, seconds: float, port: int) -> live.Result
     share than the zenoh floor's source and sink: if anything, a stricter peer.)"""
     domain = _domain(port)
     hops = [f"sims_bench_{port}_hop{i}" for i in range(live.HOPS)]
-    DomainParticipant, Topic, DataReader, DataWriter, Listener, Blob, qos = _cyclone()
+    DomainParticipant, Topic, DataReader, _, Listener, Blob, qos = _cyclone()
     argv = [sys.executable, "-m", "sims.bench.peers", "cyclone-relay", str(domain)]
     if mode == "processes":
         argvs = {f"cyclonedds relay {i + 1}": [*argv, hops[i], hops[i + 1]] for i in range(RELAYS)}
@@ -199,8 +203,6 @@ def cyclone(mode: str, rate_hz: float, seconds: float, port: int) -> live.Result
 def _cyclone_source(domain: int, topic: str, rate_hz: float, seconds: float, pids: dict[str, int]) -> None:
     """The source of the Cyclone chain: probes every 0.1 s until told to go (a line on
     stdin), then the frames (live.drive); prints what was sent and the relays' CPU."""
-    import select
-
     DomainParticipant, Topic, _, DataWriter, _, Blob, qos = _cyclone()
     dp = DomainParticipant(domain)
     writer = DataWriter(dp, Topic(dp, topic, Blob, qos=qos), qos=qos)
@@ -218,8 +220,8 @@ def _cyclone_source(domain: int, topic: str, rate_hz: float, seconds: float, pid
 def dataflow(directory: Path, rate_hz: float, seconds: float) -> Path:
     """The dataflow file: source -> relay1 -> relay2 -> relay3 -> sink, Python nodes of
     this module, every input with a queue of DORA_QUEUE."""
-    def node(nid: str, role: str, inputs: dict[str, str]) -> dict:
-        n = {"id": nid, "path": sys.executable,
+    def node(nid: str, role: str, inputs: dict[str, str]) -> dict[str, object]:
+        n: dict[str, object] = {"id": nid, "path": sys.executable,
              "args": f"-m sims.bench.peers dora-{role} {directory} {rate_hz} {seconds}"}
         if inputs:
             n["inputs"] = {k: {"source": v, "queue_size": DORA_QUEUE} for k, v in inputs.items()}
@@ -241,7 +243,10 @@ def dora(rate_hz: float, seconds: float, port: int) -> live.Result:
         directory = Path(d)
         flow = dataflow(directory, rate_hz, seconds)
         try:
-            subprocess.run([_dora_cli(), "run", str(flow)], cwd=d, stdout=subprocess.DEVNULL,
+            cli = _dora_cli()
+            if cli is None:
+                raise RuntimeError("the dora command (Python package dora-rs-cli) is not installed")
+            subprocess.run([cli, "run", str(flow)], cwd=d, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, timeout=60 + 3 * (seconds + live.WARMUP_S), check=False)
         except subprocess.TimeoutExpired as e:
             raise RuntimeError("the dora dataflow did not finish") from e

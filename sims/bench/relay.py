@@ -22,6 +22,9 @@ from typing import Any
 
 import zenoh
 
+from sims.config import load_settings
+from sims.runtime import zenoh_config
+
 
 def relay(session: zenoh.Session, key_in: str, key_out: str) -> tuple[zenoh.Publisher, zenoh.Subscriber[None]]:
     pub = session.declare_publisher(key_out, express=True)
@@ -80,9 +83,6 @@ def chain(keys: list[str]) -> list[str]:
 def main(argv: list[str]) -> None:
     """``relay ENDPOINT EDGE [EDGE ...]``: every edge on one session; a liveliness token
     ``OUT/alive`` for each, once it is declared."""
-    from sims.config import load_settings
-    from sims.runtime import zenoh_config
-
     endpoint, *edges = argv
     settings = load_settings(zenoh={"connect": [endpoint]})
     stop = threading.Event()

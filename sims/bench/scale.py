@@ -15,6 +15,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -60,9 +61,11 @@ def run(n: int, via: str, rate_hz: float, seconds: float, port: int) -> dict:
                                  rate_hz=rate_hz)
         with zenoh.open(zenoh_config(settings)) as session:
             got: dict[str, list[tuple[int, bytes]]] = {ns: [] for ns in namespaces}
-            subs = [session.declare_subscriber(keys.msf(ns), zenoh.handlers.Callback(
-                lambda s, g=got[ns]: g.append((time.time_ns(), s.payload.to_bytes())), indirect=False))
-                for ns in namespaces]
+            def into(g: list[tuple[int, bytes]]) -> Callable[[zenoh.Sample], None]:
+                return lambda s: g.append((time.time_ns(), s.payload.to_bytes()))
+
+            subs = [session.declare_subscriber(keys.msf(ns), zenoh.handlers.Callback(into(got[ns]), indirect=False))
+                    for ns in namespaces]
             pubs = [session.declare_publisher(keys.kinematics(ns), express=True) for ns in namespaces]
             for ns in namespaces:
                 spawn(f"pipeline {ns}", [*sims, "up", "--in-process", "--no-trainer", "--source", "none",

@@ -60,7 +60,7 @@ def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT
     try:
         server = foxglove.start_server(name=f"SIMS namespace {settings.namespace}", host=host, port=port,
                                        context=context)
-    except Exception as exc:  # the SDK raises its own error type (e.g. the port is taken)
+    except Exception as exc:  # noqa: BLE001 - the SDK raises its own error type (e.g. the port is taken)
         raise ConfigError(f"cannot serve Foxglove on {host}:{port}: {exc}") from None
     views = ViewChannels(settings.msf_min, settings.msf_max, settings.arbiter_estimator)
     channels = Channels(context)

@@ -30,6 +30,7 @@ from sims.config import Settings, load_settings
 from sims.errors import DecodeError, ServicesError
 from sims.messages import ARMS, FcmModel, KinematicsFrame, Scale
 from sims.runtime import Composition
+from sims.supervisor import in_process_services
 
 
 class LiveServices:
@@ -53,13 +54,11 @@ class LiveServices:
         self._errors: list[BaseException] = []
 
     def __enter__(self) -> LiveServices:
-        from sims.supervisor import in_process_services
-
         s, ns = self.settings, self.settings.namespace
         try:
             # not frozen: the study goes on after the trial, its garbage must stay collectable
-            self._comp = Composition(s, freeze=False).__enter__()
-            session = self._comp.session
+            self._comp = comp = Composition(s, freeze=False).__enter__()
+            session = comp.session
             assert session is not None
             self._sub = session.declare_subscriber(keys.msf(ns), zenoh.handlers.Callback(self._on_scale, indirect=False))
             self._pub = session.declare_publisher(keys.kinematics(ns), express=True)
@@ -67,8 +66,8 @@ class LiveServices:
 
             def run() -> None:
                 try:
-                    self._comp.run(services)
-                except BaseException as exc:  # reported by step or the wait below
+                    comp.run(services)
+                except BaseException as exc:  # noqa: BLE001 - reported by step or the wait below
                     self._errors.append(exc)
                 with self._cv:
                     self._cv.notify_all()
@@ -109,7 +108,8 @@ class LiveServices:
                   [keys.kinematics(ns), *(keys.features(ns, a) for a in ARMS), *(keys.intent(ns, a, impl) for a in ARMS)]]
         deadline = time.monotonic() + self.timeout_s
         try:
-            while not all(p.matching_status.matching for p in probes):
+            # zenoh's stub types matching_status as bool; it is a MatchingStatus
+            while not all(p.matching_status.matching for p in probes):  # type: ignore[attr-defined]
                 self._check(deadline, "the services did not subscribe")
                 time.sleep(0.01)
         finally:

@@ -193,9 +193,9 @@ def format_table(result, table: dict, comparison: dict | None = None, held_out: 
         sub = f"  {'':30}" + "".join(f"{'sim':>{cw}}{'paper' if n in rows else '':>{cw}}" for n in names)
         cmp_task = comparison.get(task)
         if cmp_task:
-            small, large = [n for n, r in rows.items() if r == "small_msf"][0], \
-                [n for n, r in rows.items() if r == "large_msf"][0]
-            sims = [n for n, r in rows.items() if r == "sims"][0]
+            small, large = next(n for n, r in rows.items() if r == "small_msf"), \
+                next(n for n, r in rows.items() if r == "large_msf")
+            sims = next(n for n, r in rows.items() if r == "sims")
             head += f"  {'ordering, lowest first':^44}  {f'{sims}/{short[small]}':^13}  {f'{sims}/{short[large]}':^13}"
             sub += f"  {'sim':<20}{'paper':<20}{'agree':<4}  {'sim':>6} {'paper':>6}  {'sim':>6} {'paper':>6}"
         lines += [head, sub]
