@@ -22,7 +22,6 @@ from sims.bridge_dvrk.robot import RobotLink, diagnose
 from sims.bridge_dvrk.ros import DvrkReader, DvrkTopics, Topic
 from sims.bridge_dvrk.scale_sink import ScaleSink
 from sims.bridge_dvrk.service import ScaleInput
-from sims.codec import encode
 from sims.config import Settings
 from sims.errors import DecodeError
 from sims.messages import LABELS, Intent, Scale
@@ -123,7 +122,8 @@ class RosBridge:
         node.subscribe(keys.msf(node.ns), Scale, results.on_scale)
         for arm in settings.arms:
             node.subscribe(keys.intent(node.ns, arm, settings.arbiter_estimator), Intent, results.on_intent)
-        self.frames = node.publisher(keys.kinematics(node.ns))
+        self.frames = keys.kinematics(node.ns)
+        node.publisher(self.frames)  # declared before the robot's first sample
         node.before_stats(self.report)
         # counters and what the bridge waits for
         self.held_by: Counter[str] = Counter()
@@ -156,8 +156,7 @@ class RosBridge:
         now_s, now_ns = time.monotonic(), time.time_ns()
         frame = assembler.frame(self.seq, now_ns, now_s)
         if frame is not None:
-            self.frames.put(encode(with_source(frame, self.source_id)))
-            self.node.published += 1
+            self.node.publish(self.frames, with_source(frame, self.source_id))
             self.seq += 1
             self.stale_frames += frame.stale
         msf_stale = self.scale.stale(now_ns)

@@ -14,11 +14,9 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-
+from sims import keys
 from sims.bridge_dvrk.replay import read_frames, restamp
 from sims.bridge_dvrk.sim import SimSurgeon
-from sims import keys
-from sims.codec import encode
 from sims.config import Settings
 from sims.errors import ConfigError
 from sims.messages import KinematicsFrame, Scale
@@ -108,10 +106,11 @@ def main(
         source_id = node.extra["source"] = new_source_id(source)
         scale = ScaleInput(settings, source_id, node.drop)
         node.subscribe(keys.msf(node.ns), Scale, scale.on_scale)
-        pub = node.publisher(keys.kinematics(node.ns))
+        kinematics = keys.kinematics(node.ns)
+        pub = node.publisher(kinematics)
         if recorded is not None:
             # a recording has a beginning: do not play it to nobody
-            from sims.replay import wait_for_subscriber
+            from sims.replay import wait_for_subscriber  # mcap and the bag reader: the replay source only
 
             wait_for_subscriber(node, pub)
             frames = _replay_frames(recorded)
@@ -126,8 +125,7 @@ def main(
             node.serve_until(due)
             if frame is None:
                 continue
-            pub.put(encode(with_source(frame, source_id)))  # a new identity each start: see sims/streams.py
-            node.published += 1
+            node.publish(kinematics, with_source(frame, source_id))  # a new identity each start: see sims/streams.py
             node.extra.update(seq=frame.header.seq, msf=scale.msf, msf_stale=int(scale.stale(time.time_ns())))
             if frame.phase is not None:
                 node.extra["phase"] = frame.phase

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from sims.bench import _pct, live
 from sims.codec import decode, encode
-from sims.messages import ArmKinematics, Header, KinematicsFrame, Side
+from sims.messages import SCHEMA_VERSION, ArmKinematics, Header, KinematicsFrame, Side
 from sims.runtime import free_port
 
 
@@ -61,7 +61,8 @@ def _native_decoder():  # noqa: ANN202 - msgspec's structs, built only when aske
         f = structs(data)
         h = f.header
         return KinematicsFrame.model_construct(
-            header=Header.model_construct(seq=h.seq, stamp_ns=h.stamp_ns, schema_version=1, source=h.source),
+            header=Header.model_construct(seq=h.seq, stamp_ns=h.stamp_ns, schema_version=SCHEMA_VERSION,
+                                          source=h.source),
             left=arm(f.left), right=arm(f.right), clutch=f.clutch, stale=f.stale, phase=f.phase)
 
     return structs, models

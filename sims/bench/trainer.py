@@ -16,6 +16,7 @@ from sims.bridge_dvrk.sim import SimSurgeon
 from sims.codec import encode
 from sims.config import load_settings
 from sims.messages import Features, Header, Intent
+from sims.runtime import Node, percentile
 from sims.services.feature_extractor.features import FeatureExtractor
 from sims.services.trainer.fit import fit_model, refit
 from sims.services.trainer.selection import SequenceBuffer
@@ -52,7 +53,7 @@ REFIT_LOOP = """
 import time, numpy as np
 from sims.bench.trainer import ten_minutes_of_features
 from sims.services.trainer.fit import fit_model
-from sims.services.trainer.service import background_priority
+from sims.runtime import background_priority
 background_priority()  # as the trainer's refit thread does
 data = ten_minutes_of_features()
 end = time.time() + {seconds}
@@ -63,8 +64,6 @@ while time.time() < end:
 
 
 def estimator_latency(port: int, seconds: float, with_refit: bool) -> dict:
-    from sims.runtime import Node
-
     ns = f"benchtrain{port}"
     settings = load_settings(namespace=ns, zenoh={"connect": [f"tcp/127.0.0.1:{port}"]})
     args = ["--connect", f"tcp/127.0.0.1:{port}", "--namespace", ns]
@@ -95,6 +94,4 @@ def estimator_latency(port: int, seconds: float, with_refit: bool) -> dict:
             if p is not None:
                 p.terminate()
                 p.wait(timeout=10)
-    from sims.runtime import percentile
-
     return {"with_refit": with_refit, "n": len(lat), "p50_us": percentile(lat, 0.5), "p99_us": percentile(lat, 0.99)}

@@ -19,6 +19,7 @@ every condition (common random numbers: the comparison between conditions is pai
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
@@ -31,9 +32,15 @@ import numpy as np
 from sims import metrics
 from sims.config import Settings, load_settings
 from sims.errors import ConfigError, ModelRejected
-from sims.messages import ARMS, ArmKinematics, FcmModel, Header, KinematicsFrame, Side
+from sims.estimators import create
+from sims.messages import ARMS, SCHEMA_VERSION, ArmKinematics, FcmModel, Header, KinematicsFrame, Side
+from sims.model import fit_defaults
+from sims.offline import Pipeline
+from sims.services.feature_extractor.features import FeatureExtractor
+from sims.services.trainer.fit import accept, fit_model
+from sims.study import table
 from sims.study.analysis import collision_context
-from sims.study.config import TASK_NAMES, StudyConfig
+from sims.study.config import TASK_NAMES, StudyConfig, load_study_config
 from sims.study.operator import Operator, Participant, draw_participant
 from sims.study.tasks import CollisionMonitor, Task, build_task
 from sims.study.teleop import Teleop
@@ -134,7 +141,7 @@ def _frame(seq: int, stamp_ns: int, hands: dict, hand_vel: dict, teleop: Teleop,
             following=True,
         ))
     return KinematicsFrame.model_construct(
-        header=Header.model_construct(seq=seq, stamp_ns=stamp_ns, schema_version=1),
+        header=Header.model_construct(seq=seq, stamp_ns=stamp_ns, schema_version=SCHEMA_VERSION),
         left=arms[0], right=arms[1], clutch=clutch, stale=False, phase=phase,
     )
 
@@ -149,8 +156,6 @@ def run_trial(task: Task, participant: Participant, condition: Condition, config
     if given, every sample's (f1, f2, f3) of both arms is appended to it. ``live``: the
     pipeline is the live services over Zenoh (:mod:`sims.study.live`), not the pure
     classes."""
-    from sims.services.feature_extractor.features import FeatureExtractor
-
     settings = condition.settings
     fixed = condition.fixed_msf
     moving = use_pipeline if use_pipeline is not None else fixed is None
@@ -235,13 +240,10 @@ def _stepper(settings: Settings, model: FcmModel | None, live: bool, stack: Exit
     arm's label and each arm's own MSF out (live: the scale only), and the MSF before
     the first frame. Live services are closed with ``stack``."""
     if live:
-        from sims.study.live import LiveServices
+        from sims.study.live import LiveServices  # zenoh and the services, only with --live
 
         services = stack.enter_context(LiveServices(settings, model))
         return (lambda frame: (services.step(frame), {}, {})), services.msf
-    from sims.offline import Pipeline
-    from sims.services.intent_estimator.estimators import create
-
     estimators = {a: create(settings.arbiter_estimator, settings, a) for a in ARMS}
     if model is not None:
         estimators = {a: e.with_model(model) or e for a, e in estimators.items()}
@@ -286,16 +288,13 @@ def calibrate(person: Participant, settings: Settings, config: StudyConfig, task
     """As ``sims calibrate`` does on the robot: features of both arms over
     ``calibration_trials`` peg transfers at the nominal MSF, fitted and accepted by the
     trainer's rules (services/trainer/fit.py)."""
-    from sims.services.trainer.fit import accept, fit_model
-
     held = fixed_condition("calibration", settings, settings.msf_nominal)
     rows: list[tuple[float, float, float]] = []
     for k in range(config.study.calibration_trials):
         rng = np.random.default_rng([config.study.seed, 4, person.index, k])
         run_trial(task, person, held, config, rng, k, features=rows)
     try:
-        model = fit_model(np.asarray(rows), m=settings.m or 2.0, weights=tuple(settings.weights or (1.0, 1.0, 1.0)),
-                          seed=settings.trainer.seed,
+        model = fit_model(np.asarray(rows), *fit_defaults(settings), seed=settings.trainer.seed,
                           provenance={"user": f"simulated participant {person.index}", "kind": "calibration",
                                       "msf": settings.msf_nominal})
         model = accept(model, settings.trainer.min_fpc, settings.trainer.min_separation)
@@ -353,12 +352,10 @@ def study(settings: Settings, config: StudyConfig, out: Path, extra_conditions: 
           plots: bool = True, live: bool = False) -> StudyResult:
     """``sims study``: run it, write study.json, table.txt and (unless ``plots`` is
     False) the PNGs to ``out``; return the result."""
-    from sims.study import table
-
     result = run_study(settings, config, extra_conditions, live)
     table.write(result, out)
     if plots:
-        from sims.study import plots as plotting
+        from sims.study import plots as plotting  # matplotlib, only with plots
 
         plotting.write(result, out)
     return result
@@ -378,17 +375,13 @@ def study_command(settings: Settings, out: Path, study_config: Path | None = Non
                   sweep: list[str] | None = None) -> int:
     """``sims study``: print the table, say where everything went; with ``sweep``, the
     SIMS condition over that grid of settings instead (:mod:`sims.study.sweep`)."""
-    import sys
-
-    from sims.study.config import load_study_config
-
     config = load_study_config(study_config, participants=participants, repetitions=repetitions, seed=seed,
                                tasks=tasks)
     if sweep:
         if live or conditions:
             raise ConfigError("--sweep runs the pure pipeline on the study's own conditions: "
                               "not with --live or --condition")
-        from sims.study.sweep import sweep_command
+        from sims.study.sweep import sweep_command  # sweep imports this module
 
         return sweep_command(settings, config, out, sweep, plots)
     extra = dict(parse_condition(c) for c in conditions or [])
