@@ -10,7 +10,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from sims.errors import ConfigError
+from sims.errors import ConfigError, validation_errors
 
 DEFAULT_FILE = Path(__file__).with_name("study.toml")
 TASK_NAMES = ("peg_transfer", "knot_tying", "suturing")
@@ -184,10 +184,7 @@ def load_study_config(path: Path | str | None = None, **study_overrides: Any) ->
     try:
         config = StudyConfig.model_validate(data)
     except ValidationError as exc:
-        parts = []
-        for err in exc.errors():
-            loc = ".".join(str(p) for p in err["loc"] if not isinstance(p, int))
-            parts.append(f"study setting '{loc}': {err['msg'].removeprefix('Value error, ')}")
+        parts = [f"study setting '{loc}': {msg}" for loc, msg, _ in validation_errors(exc, indexes=False)]
         raise ConfigError("; ".join(parts)) from None
     s = config.study
     if s.example_participant >= s.participants:
