@@ -111,7 +111,7 @@ def read_frames(path: Path | str, dvrk: DvrkSettings | None = None) -> list[Kine
     (``sims record``, ``sims sim``, ``sims import``) or a ROS 2 bag of the dVRK's topics (a
     rosbag2 folder, or its .mcap or .db3 file; ``dvrk`` maps its topics). A ``.kin`` file
     is refused in one line that says how to convert it."""
-    from sims.bridge_dvrk.rosbag import is_rosbag, read_bag
+    from sims.bridge_dvrk.rosbag import is_rosbag, read_bag  # rosbag imports this module (a cycle); scipy on use
     from sims.recording import is_recording, read_kinematics, refuse_kin  # only MCAP inputs need mcap
 
     path = Path(path)

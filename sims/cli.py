@@ -313,6 +313,9 @@ def check_numbers(args: argparse.Namespace) -> None:
 
 
 def dispatch(args: argparse.Namespace) -> int:
+    """Run the command. Each command imports its module here, when it runs (here and in
+    _tools and _run): ``sims --help`` and every command load only what they use, not
+    zenoh, scipy, mcap and matplotlib for all."""
     check_numbers(args)
     settings = settings_from_args(args)
     if args.command == "config":

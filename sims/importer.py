@@ -19,8 +19,9 @@ from pathlib import Path
 
 import msgpack
 
-from sims.bridge_dvrk.replay import JIGSAWS_RATE_HZ, read_jigsaws
 from sims import keys
+from sims.bridge_dvrk.replay import JIGSAWS_RATE_HZ, read_jigsaws
+from sims.bridge_dvrk.rosbag import read_bag, write_bag
 from sims.codec import validate
 from sims.config import Settings
 from sims.errors import DecodeError, InputError
@@ -115,8 +116,6 @@ def read_kin(path: Path | str) -> list[KinematicsFrame]:
 def import_rosbag2(bag_path: Path, out: Path, settings: Settings, overwrite: bool = False) -> Imported:
     """``sims import rosbag2 BAG --out FILE.mcap``: a ROS 2 bag of the dVRK's topics as a
     SIMS recording (the kinematics frames the bridge would build, at the bag's own times)."""
-    from sims.bridge_dvrk.rosbag import read_bag
-
     if out.exists() and not overwrite:
         raise InputError(refuse_overwrite(out))
     bag = read_bag(bag_path, settings.dvrk)  # checked before anything is written
@@ -130,8 +129,6 @@ def export_rosbag2(recording: Path, out: Path, settings: Settings, storage: str 
                    overwrite: bool = False) -> dict[str, int]:
     """``sims export FILE.mcap --ros2-bag OUT``: a SIMS recording as a ROS 2 bag (the
     kinematics on the dVRK's own topics, the MSF, labels and confidences on /sims/...)."""
-    from sims.bridge_dvrk.rosbag import write_bag
-
     reader = RecordingReader(recording)
     frames: list[KinematicsFrame] = []
     scales: list[Scale] = []

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from sims.config import load_settings
+from sims.study import runner
 from sims.study.config import TASK_NAMES, StudyConfig, load_study_config
 from sims.study.table import PAPER_METRICS, PAPER_TASKS, load_paper
 
@@ -42,8 +43,6 @@ def with_values(config: StudyConfig, values: dict[str, Any]) -> StudyConfig:
 def fixed_rows(config: StudyConfig) -> dict[str, dict[str, float]]:
     """The calibration task under both fixed MSFs: {small_msf|large_msf: {metric: mean}},
     trials in the order and with the draws the study gives them."""
-    from sims.study import runner
-
     settings = load_settings()
     conditions = runner.default_conditions(settings, config)
     task_name = config.calibration.task

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from sims.errors import InputError
+from sims.study.analysis import BEFORE, _generic
 from sims.study.table import METRICS, SIMULATION_NOTE, TASK_TITLES, aggregate, compare, load_paper, paper_rows
 from sims.study.tasks import build_task
 
@@ -165,8 +166,6 @@ def collisions_figure(result, path: Path) -> None:  # noqa: ANN001
     (thin: each event, up to 60; thick: the mean), per condition; the share of the
     colliding arm's labels that were coarse over the same 2 s (conditions whose MSF
     moves); and the collisions by object and goal per condition. From each trial's collision context (sims/study/analysis.py)."""
-    from sims.study.analysis import BEFORE, _generic
-
     plt = _pyplot()
     tasks = list(result.config.study.tasks)
     names = [c.name for c in result.conditions]

@@ -23,10 +23,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from sims.config import Settings, load_settings, parse_assignment
 from sims.errors import ConfigError, InputError
+from sims.study import runner
 from sims.study.config import TASK_NAMES, StudyConfig
+from sims.study.plots import _pyplot
 
 
 def parse_sweep(texts: list[str]) -> dict[str, list[Any]]:
@@ -110,8 +113,6 @@ class _Job:
 def _run(job: _Job) -> list[dict[str, Any]]:
     """One participant's trials of one condition, as the study gives them (its calibration,
     schedule positions and draws)."""
-    from sims.study import runner
-
     config, settings = job.config, job.settings
     conditions = runner.default_conditions(settings, config)
     cond = next(c for c in conditions if c.name == job.condition or (job.condition == "SIMS" and c.fixed_msf is None))
@@ -143,9 +144,6 @@ def _summary(trials: list[dict[str, Any]]) -> dict[str, Any]:
 def run_sweep(settings: Settings, config: StudyConfig, grid: dict[str, list[Any]], workers: int = 2,
               progress: bool = True) -> dict[str, Any]:
     """Every point's SIMS trials and the fixed references, in parallel over ``workers``."""
-    from tqdm import tqdm
-
-    from sims.study import runner
 
     grid_points = points(settings, grid)
     conds = runner.default_conditions(settings, config)
@@ -205,8 +203,6 @@ def format_sweep(sweep: dict[str, Any]) -> str:
 
 
 def pareto_figure(sweep: dict[str, Any], path: Path) -> None:
-    from sims.study.plots import _pyplot
-
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 5.5))
     rows = sweep["points"]

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from sims.errors import InputError
+from sims.study.analysis import summarise
 
 METRICS: tuple[tuple[str, str, str], ...] = (
     ("collisions", "collisions", "count"),
@@ -239,7 +240,6 @@ def format_table(result, table: dict, comparison: dict | None = None, held_out: 
 
 
 def to_json(result, table: dict, comparison: dict, paper: dict, held_out: dict) -> dict[str, Any]:  # noqa: ANN001
-    from sims.study.analysis import summarise
 
     return {
         "simulation": True,
