@@ -232,9 +232,9 @@ def test_arbiter_publishes_one_scale_per_frame_counts_shadow_and_refusals() -> N
     w.put(keys.intent(NS, "left", "fcm"), intent(4, "right"))  # the right arm's payload on the left key
     w.put(keys.intent(NS, "left", "fcm"), intent(5, "left", source="src-b"))  # a second source
     scales = w.sent(keys.msf(NS), Scale)
-    # seq 1: out with the left arm alone (the right not fresh yet), again with both; then
-    # each seq once every fresh arm has reported it
-    assert [s.header.seq for s in scales] == [1, 1, 2, 3]
+    # seq 1: out once both arms have reported it (the start-up join); then each seq once
+    # every fresh arm has reported it
+    assert [s.header.seq for s in scales] == [1, 2, 3]
     assert all(0.2 <= s.msf <= 0.4 and not s.failsafe for s in scales)
     assert scales[-1].msf > scales[0].msf  # coarse: ramps up
     assert w.service.dropped == {"wrong_arm": 1, "second_source": 1}
@@ -257,6 +257,42 @@ def test_arbiter_fails_safe_to_msf_min_when_intents_stop() -> None:
     assert scales and all(s.failsafe for s in scales)
     msfs = [s.msf for s in scales]
     assert msfs == sorted(msfs, reverse=True) and msfs[-1] < 0.4 and min(msfs) >= 0.2
+    w.close()
+
+
+def test_arbiter_gives_the_in_step_scales_whatever_order_the_arms_intents_arrive_in() -> None:
+    """Each arm's intents come on their own key, so live the right arm's seq 1 can arrive
+    before the left's seq 0 (the flaky replay test's mismatch at seq 0: seq 0 went out
+    again after seq 1, from seq 1's MSF). The scales are the in-step order's (the offline
+    loop's): each seq once, in order, the first with both arms."""
+    labels = {"left": [2, 2, 0, 2], "right": [0, 1, 2, 0]}
+
+    def run(order: list[tuple[str, int]]) -> tuple[list[Scale], dict]:
+        w = Wired(ArbiterService(settings()))
+        for arm, seq in order:
+            w.put(keys.intent(NS, arm, "fcm"), intent(seq, arm, label=labels[arm][seq]))
+        scales, dropped = w.sent(keys.msf(NS), Scale), dict(w.service.dropped)
+        w.close()
+        return scales, dropped
+
+    in_step, _ = run([(arm, seq) for seq in range(4) for arm in ("left", "right")])
+    racy, dropped = run([("right", 0), ("right", 1), ("left", 0), ("left", 1), ("right", 2), ("right", 3),
+                         ("left", 2), ("left", 3)])
+    assert [s.header.seq for s in racy] == [s.header.seq for s in in_step] == [0, 1, 2, 3]
+    assert [(s.msf, s.msf_left, s.msf_right) for s in racy] == [(s.msf, s.msf_left, s.msf_right) for s in in_step]
+    assert in_step[0].msf == pytest.approx(0.2 + 0.5 / 60)  # left's coarse step at seq 0 is in
+    assert dropped == {}
+
+
+def test_arbiter_drops_and_counts_the_output_of_an_intent_below_the_last_seq_out() -> None:
+    w = Wired(ArbiterService(settings()))
+    t0, period = time.time_ns(), 16_666_667
+    for seq in range(21):  # the right arm silent: the start-up join times out (0.25 s), left alone
+        w.service.on_intent("left", intent(seq, "left", label=1), t0 + seq * period)
+    out = len(w.sent(keys.msf(NS), Scale))
+    assert out == 6  # seqs 15..20
+    w.service.on_intent("right", intent(18, "right"), t0 + 20 * period + 1_000_000)  # right, late
+    assert len(w.sent(keys.msf(NS), Scale)) == out and w.service.dropped == {"late": 1}
     w.close()
 
 
