@@ -40,7 +40,7 @@ def _nearest_rotation(m: list[float]) -> tuple[float, ...]:
     """JIGSAWS's matrices are orthonormal to about 1e-3 only (rounded in the files): the
     nearest rotation, as a dVRK's quaternion gives it, so that a trial and a ROS 2 bag of
     it (poses as quaternions) have the same tool axis."""
-    from scipy.spatial.transform import Rotation
+    from scipy.spatial.transform import Rotation  # about 0.3 s: for JIGSAWS only, not the sim bridge
 
     return tuple(float(v) for v in Rotation.from_matrix(np.reshape(m, (3, 3))).as_matrix().reshape(9))
 

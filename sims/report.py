@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.ndimage import median_filter, uniform_filter1d
 
 from sims import metrics
 from sims.bridge_dvrk.replay import at_source_rate
@@ -276,8 +277,6 @@ def _window(t: np.ndarray) -> int:
 def smoothed(t: np.ndarray, x: np.ndarray) -> np.ndarray:
     """A moving mean over SMOOTH_S along axis 0; samples without a value (NaN) stay out
     of the mean and stay NaN."""
-    from scipy.ndimage import uniform_filter1d
-
     ok = np.isfinite(x)
     n = _window(t)
     total = uniform_filter1d(np.where(ok, x, 0.0), n, axis=0, mode="nearest")
@@ -289,8 +288,6 @@ def smoothed(t: np.ndarray, x: np.ndarray) -> np.ndarray:
 def held_labels(t: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """The label over SMOOTH_S by the median (labels are ordered: fine < neutral < coarse),
     so a band shows what was held, not each sample's flicker; no label (-1) stays."""
-    from scipy.ndimage import median_filter
-
     out = median_filter(labels, size=_window(t), mode="nearest")
     return np.where(labels < 0, -1, out)
 

@@ -118,6 +118,7 @@ def _peer_reason(system: str, mode: str) -> str | None:
 
 def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: bool = True,
         scale_counts: tuple[int, ...] = (1, 2, 4, 8), compare: dict | None = None) -> dict:
+    # the parts load on use: every relay (python -m sims.bench.relay) imports this package, and stays bare
     from sims.bench import live, offline, peers, scale
 
     console = Console(stderr=True, width=170)
