@@ -3,6 +3,7 @@ that are always stopped, and an in-test observer session."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
+import jsonschema
 import pytest
 
 from sims.config import Settings, load_settings
@@ -125,6 +127,30 @@ def pipeline(impls: list[str] | None = None, trainer: bool = False, **overrides)
     their own source), from the declared topology (sims/topology.py)."""
     settings = load_settings(**overrides)
     return [("run", *i.argv()) for i in instances(settings, impls, source="none", trainer=trainer)]
+
+
+def viewer_validator(schema: dict | bytes | str, plain: bool = True) -> jsonschema.protocols.Validator:
+    """A channel's JSON Schema as a viewer takes it, by the ``jsonschema`` package: valid
+    for the draft it names; ``plain`` (the recorder's own schemas, sims.recording): no
+    ``$ref`` left and one ``type`` for every property, which Foxglove's plots need. The
+    validator it returns checks messages as a viewer would (``.validate(value)``)."""
+    if not isinstance(schema, dict):
+        schema = json.loads(schema)
+    cls = jsonschema.validators.validator_for(schema)
+    cls.check_schema(schema)
+    if plain:
+        assert "$ref" not in json.dumps(schema), "a viewer schema has its references inlined"
+        _one_type_each(schema)
+    return cls(schema)
+
+
+def _one_type_each(schema: dict, where: str = "$") -> None:
+    for name, sub in schema.get("properties", {}).items():
+        assert isinstance(sub.get("type"), str), f"{where}.{name}: a property needs one 'type' for viewers"
+        _one_type_each(sub, f"{where}.{name}")
+    for key in ("items", "additionalProperties"):
+        if isinstance(schema.get(key), dict):
+            _one_type_each(schema[key], f"{where}[{key}]")
 
 
 def jigsaws_files() -> list[Path]:

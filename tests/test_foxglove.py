@@ -41,7 +41,7 @@ from sims.model import load_model
 from sims.offline import Pipeline, closed_loop_sim
 from sims.recording import RecordingWriter
 from sims.runtime import Node, free_port, instance_name
-from tests.conftest import Served, run_cli
+from tests.conftest import Served, run_cli, viewer_validator
 
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
 MESSAGE_DATA = 0x01
@@ -124,10 +124,7 @@ class FoxgloveClient:
 
 
 def validator(schema_data: bytes) -> jsonschema.protocols.Validator:
-    schema = json.loads(schema_data)
-    cls = jsonschema.validators.validator_for(schema)
-    cls.check_schema(schema)
-    return cls(schema)
+    return viewer_validator(schema_data, plain=False)  # Foxglove's own schemas among them
 
 
 def check_channel(schema_name: str, encoding: str, schema_encoding: str | None, schema_data: bytes) -> None:

@@ -18,8 +18,7 @@ from sims.codec import encode
 from sims.messages import Features, KinematicsFrame, Scale, Stats
 from sims.recording import RecordingReader, RecordingWriter
 from sims.runtime import Node
-from tests.conftest import Bus, run_cli
-from tests.jsonschema_subset import check_structure, validate
+from tests.conftest import Bus, run_cli, viewer_validator
 from tests.test_live import PIPELINE, Watch
 
 pytestmark = pytest.mark.integration
@@ -86,10 +85,9 @@ def test_record_at_1khz_loses_nothing_and_survives_sigterm(bus, tmp_path) -> Non
         checked = 0
         for schema, channel, message in reader.iter_messages(topics=list(published)):
             if schema.id not in schemas:
-                schemas[schema.id] = json.loads(schema.data)
-                check_structure(schemas[schema.id])
-            if checked % 20 == 0:  # the pure-Python schema check on a sample; pydantic on all
-                validate(json.loads(message.data), schemas[schema.id])
+                schemas[schema.id] = viewer_validator(schema.data)
+            if checked % 20 == 0:  # jsonschema on a sample, as a viewer checks it; pydantic on all
+                schemas[schema.id].validate(json.loads(message.data))
             model = keys.message_type(channel.topic)
             assert model.model_validate_json(message.data).header.stamp_ns == message.publish_time
             assert message.log_time >= message.publish_time

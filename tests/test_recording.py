@@ -18,8 +18,7 @@ from sims.messages import ARMS, Features, Header, Intent, KinematicsFrame, Model
 from sims.offline import Pipeline, closed_loop_sim
 from sims.recording import RecordingReader, RecordingWriter, json_schema
 from sims.report import report
-from tests.conftest import jigsaws_files, needs_jigsaws, run_cli
-from tests.jsonschema_subset import check_structure, validate
+from tests.conftest import jigsaws_files, needs_jigsaws, run_cli, viewer_validator
 
 NS = "rec"
 NS_DEFAULT = "default"
@@ -62,9 +61,8 @@ def test_schemas_are_plain_and_every_message_validates(tmp_path) -> None:
             assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
             doc = json.loads(schema.data)
             assert "$defs" not in doc and "$ref" not in schema.data.decode()
-            check_structure(doc)
             value = json.loads(message.data)
-            validate(value, doc)
+            viewer_validator(doc).validate(value)
             model = keys.message_type(channel.topic)
             assert schema.name == f"sims.{model.__name__}"
             msg = model.model_validate(value)
@@ -76,7 +74,7 @@ def test_schemas_are_plain_and_every_message_validates(tmp_path) -> None:
 
 @pytest.mark.parametrize("model", [KinematicsFrame, Features, Intent, Scale, Stats, ModelUpdate])
 def test_every_message_type_has_a_viewer_schema(model) -> None:
-    check_structure(json_schema(model))
+    viewer_validator(json_schema(model))
 
 
 def test_roundtrip_is_exact_and_optional_fields_survive(tmp_path) -> None:
