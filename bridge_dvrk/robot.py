@@ -249,6 +249,7 @@ class RobotLink:
         assert self.session is not None and self.scheme is not None
         for topic in self.topics.inputs:
             key, cb = self.scheme.subscribe_key(topic), self._handler(topic)
+            sub: zenoh.ext.AdvancedSubscriber[None] | zenoh.Subscriber[None]
             if topic.latched:
                 # the publisher's cache answers with the current state; a publisher that
                 # appears later is queried too (late-publisher detection)

@@ -12,7 +12,7 @@ import os
 import re
 import string
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 from pydantic import (
     BaseModel,
@@ -207,7 +207,7 @@ class DvrkSettings(BaseModel):
     @field_validator(*_TOPIC_PLACEHOLDERS)
     @classmethod
     def _topic(cls, v: str, info: ValidationInfo) -> str:
-        allowed = _TOPIC_PLACEHOLDERS[info.field_name]
+        allowed = _TOPIC_PLACEHOLDERS[cast(str, info.field_name)]  # a field validator's info names its field
         try:
             used = {name for _, name, _, _ in string.Formatter().parse(v) if name is not None}
             sample = v.format(**{k: "X" for k in allowed})
@@ -298,7 +298,8 @@ class Settings(BaseSettings):
     queue_size: int = Field(default=1024, ge=1, description="bounded input queue per service")
     inline_budget_us: float = Field(
         default=1000.0, ge=0,
-        description="a handler quicker than this runs on Zenoh's thread; a slower one's samples queue (0: always queue)",
+        description="a handler quicker than this runs on Zenoh's thread; a slower one's samples queue "
+                    "(0: always queue)",
     )
     seed: int = Field(default=0, ge=0, description="simulator seed")
 
@@ -379,7 +380,9 @@ def load_settings(config_file: Path | str | None = None, **overrides: Any) -> Se
     cls = Settings
     if path is not None:
         key = "json_file" if path.suffix == ".json" else "toml_file"
-        cls = type("Settings", (Settings,), {"model_config": {**Settings.model_config, key: path}})
+        # a subclass of Settings that reads the file
+        config = {"model_config": {**Settings.model_config, key: path}}
+        cls = cast("type[Settings]", type("Settings", (Settings,), config))
     try:
         settings = cls(**{k: v for k, v in overrides.items() if v is not None})
     except ValidationError as exc:

@@ -80,8 +80,9 @@ def summarise(obs: Observer) -> dict[str, Any]:
             if g is not None:
                 agree[arm][0] += g == truth
                 agree[arm][1] += 1
-        if None not in got:
-            agree["max"][0] += max(got) == truth  # the arm that drives the MSF (OR rule)
+        both = [g for g in got if g is not None]
+        if len(both) == len(got):
+            agree["max"][0] += max(both) == truth  # the arm that drives the MSF (OR rule)
             agree["max"][1] += 1
     first = min(obs.msf, default=0)
     last = max(obs.msf, default=-1)

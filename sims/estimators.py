@@ -43,7 +43,7 @@ Estimate = tuple[tuple[float, float, float], int, float]
 _REAL = (float, int)
 
 
-def estimate_problem(estimate: Any) -> str | None:  # anything a plugin returned
+def estimate_problem(estimate: Any) -> str | None:  # noqa: ANN401 - anything a plugin returned, checked here
     """Why an estimate may not be sent as an Intent (None: it may)."""
     try:
         scores, label, confidence = estimate

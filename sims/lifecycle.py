@@ -16,6 +16,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -25,13 +26,16 @@ from sims.bridge_dvrk.replay import at_source_rate, read_frames
 from sims.config import Settings
 from sims.errors import ConfigError, InputError, ModelRejected, SimsError
 from sims.estimators import available
-from sims.messages import ARMS, Features
+from sims.messages import ARMS, FcmModel, Features
 from sims.model import fit_defaults
 from sims.runtime import Node, install_signal_handlers
 from sims.services.feature_extractor.features import FeatureExtractor
 from sims.services.trainer.fit import accept, fit_model, refit
 from sims.services.trainer.selection import SequenceBuffer
 from sims.supervisor import Supervisor
+
+if TYPE_CHECKING:
+    import zenoh
 
 
 def _profile_dir(settings: Settings) -> Path:
@@ -132,7 +136,7 @@ def train(settings: Settings, recordings: list[Path]) -> int:
     return 0
 
 
-def _print_model(model, n: int, path: Path) -> None:  # noqa: ANN001
+def _print_model(model: FcmModel, n: int, path: Path) -> None:
     print(f"model v{model.version} from {n} samples -> {path}")
     for name, c in model.centers.items():
         print(f"  {name}: fine {c[0]:.4f}  neutral {c[1]:.4f}  coarse {c[2]:.4f}")
@@ -147,7 +151,7 @@ def ctl_arbiter(settings: Settings, estimator: str | None) -> int:
         if estimator is not None and reply.ok is not None:
             if estimator not in available():  # the arbiter answers that one: unknown, and what is known
                 reply = _ask_arbiter(node, {"estimator": estimator})
-                raise SimsError(f"arbiter refused: {reply.err.payload.to_string()}" if reply.ok is None
+                raise SimsError(f"arbiter refused: {_refusal(reply)}" if reply.ok is None
                                 else f"arbiter accepted an unknown estimator {estimator!r}")
             running = _estimators_running(node, settings.arms)
             missing = [arm for arm in settings.arms if estimator not in running.get(arm, set())]
@@ -157,12 +161,13 @@ def ctl_arbiter(settings: Settings, estimator: str | None) -> int:
                                 f"(running: {have}); start it (sims up --impl {estimator}) before switching")
             reply = _ask_arbiter(node, {"estimator": estimator})
     if reply.ok is None:
-        raise SimsError(f"arbiter refused: {reply.err.payload.to_string()}")
+        raise SimsError(f"arbiter refused: {_refusal(reply)}")
     print(f"arbiter estimator: {json.loads(reply.ok.payload.to_string())['estimator']}")
     return 0
 
 
-def _ask_arbiter(node, request: dict):  # noqa: ANN001, ANN202
+def _ask_arbiter(node: Node, request: dict) -> zenoh.Reply:
+    assert node.session is not None  # a Node's session is open inside its with
     deadline = time.monotonic() + 3.0
     while True:
         replies = list(node.session.get(keys.ctl(node.ns, "arbiter"), payload=json.dumps(request), timeout=1.0))
@@ -174,9 +179,15 @@ def _ask_arbiter(node, request: dict):  # noqa: ANN001, ANN202
     return replies[0]
 
 
-def _estimators_running(node, arms: tuple[str, ...] | list[str], timeout_s: float = 1.0) -> dict[str, set[str]]:  # noqa: ANN001
+def _refusal(reply: zenoh.Reply) -> str:
+    return reply.err.payload.to_string() if reply.err is not None else "(no reason given)"
+
+
+def _estimators_running(node: Node, arms: tuple[str, ...] | list[str],
+                        timeout_s: float = 1.0) -> dict[str, set[str]]:
     """Which estimator implementations have a live instance, per arm, by liveliness
     (an estimator's instance is named ``{arm}-{impl}-{host}-{pid}``)."""
+    assert node.session is not None  # a Node's session is open inside its with
     names = available()
     running: dict[str, set[str]] = {}
     for reply in node.session.liveliness().get(keys.alive(node.ns, "intent-estimator", "*"), timeout=timeout_s):

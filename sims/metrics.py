@@ -17,14 +17,14 @@ from __future__ import annotations
 
 import itertools
 import math
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from sims.messages import LABELS
 
 
-def _t(t: Any) -> np.ndarray:
+def _t(t: ArrayLike) -> np.ndarray:
     t = np.asarray(t, dtype=float)
     if t.ndim != 1:
         raise ValueError("t must be one-dimensional")
@@ -33,7 +33,7 @@ def _t(t: Any) -> np.ndarray:
     return t
 
 
-def hold_durations(t: Any) -> np.ndarray:
+def hold_durations(t: ArrayLike) -> np.ndarray:
     """How long each sample holds: up to the next sample; the last for the median period."""
     t = _t(t)
     if t.size == 0:
@@ -44,19 +44,19 @@ def hold_durations(t: Any) -> np.ndarray:
     return np.append(dt, np.median(dt))
 
 
-def completion_time(t: Any) -> float:
+def completion_time(t: ArrayLike) -> float:
     t = _t(t)
     return float(t[-1] - t[0]) if t.size else 0.0
 
 
-def path_length(positions: Any) -> float:
+def path_length(positions: ArrayLike) -> float:
     p = np.asarray(positions, dtype=float)
     if p.ndim != 2 or len(p) < 2:
         return 0.0
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
-def jerk(t: Any, positions: Any) -> np.ndarray:
+def jerk(t: ArrayLike, positions: ArrayLike) -> np.ndarray:
     """Jerk at each run of four samples (N-3 rows), by third divided differences."""
     t = _t(t)
     p = np.asarray(positions, dtype=float)
@@ -74,7 +74,7 @@ def jerk(t: Any, positions: Any) -> np.ndarray:
     return 6.0 * d  # 3! times the third divided difference = d^3 x / dt^3
 
 
-def mean_squared_jerk(t: Any, positions: Any) -> float | None:
+def mean_squared_jerk(t: ArrayLike, positions: ArrayLike) -> float | None:
     """Mean of |jerk|^2 (m^2/s^6); None with fewer than four samples or repeated stamps."""
     j = jerk(t, positions)
     if len(j) == 0 or not np.all(np.isfinite(j)):
@@ -82,7 +82,7 @@ def mean_squared_jerk(t: Any, positions: Any) -> float | None:
     return float(np.mean(np.sum(j * j, axis=1)))
 
 
-def clutch_events(t: Any, clutch: Any) -> tuple[int, float]:
+def clutch_events(t: ArrayLike, clutch: ArrayLike) -> tuple[int, float]:
     """(number of presses, seconds clutched)."""
     c = np.asarray(clutch, dtype=bool)
     hold = hold_durations(t)
@@ -92,7 +92,7 @@ def clutch_events(t: Any, clutch: Any) -> tuple[int, float]:
     return presses, float(hold[c].sum())
 
 
-def time_in_labels(t: Any, labels: Any) -> dict[str, float]:
+def time_in_labels(t: ArrayLike, labels: ArrayLike) -> dict[str, float]:
     """Seconds spent in each label (fine, neutral, coarse); samples without one (-1) count
     in none."""
     lab = np.asarray(labels, dtype=int)
@@ -100,7 +100,7 @@ def time_in_labels(t: Any, labels: Any) -> dict[str, float]:
     return {name: float(hold[lab == i].sum()) for i, name in enumerate(LABELS)}
 
 
-def msf_stats(msf: Any, t: Any | None = None) -> dict[str, float | None]:
+def msf_stats(msf: ArrayLike, t: ArrayLike | None = None) -> dict[str, float | None]:
     """Mean (time-weighted when ``t`` is given), spread and range of an MSF trace; NaN
     samples (no MSF yet) are left out."""
     m = np.asarray(msf, dtype=float)
@@ -118,7 +118,7 @@ def msf_stats(msf: Any, t: Any | None = None) -> dict[str, float | None]:
             "p95": p95, "max": float(v.max())}
 
 
-def segments(t: Any, seq: Any, max_gap_s: float) -> list[slice]:
+def segments(t: ArrayLike, seq: ArrayLike, max_gap_s: float) -> list[slice]:
     """Split a recording into trials where time jumps by more than ``max_gap_s`` or goes
     back, or the frame seq goes back (a source restarted)."""
     t = _t_any(t)
@@ -131,6 +131,6 @@ def segments(t: Any, seq: Any, max_gap_s: float) -> list[slice]:
     return [slice(a, b) for a, b in itertools.pairwise(bounds) if b > a]
 
 
-def _t_any(t: Any) -> np.ndarray:
+def _t_any(t: ArrayLike) -> np.ndarray:
     # segmentation is where a time jump backwards is allowed: it is one of the cuts
     return np.asarray(t, dtype=float)

@@ -20,7 +20,8 @@ from sims.messages import ARMS, Arm, KinematicsFrame
 from sims.services.feature_extractor.features import FeatureExtractor
 from sims.services.msf_arbiter.ramp import MsfArbiter, RampParams
 
-COLUMNS = ("seq", "t", "arm", "f1", "f2", "f3", "u_fine", "u_neutral", "u_coarse", "label", "confidence", "msf_arm", "msf")
+COLUMNS = ("seq", "t", "arm", "f1", "f2", "f3", "u_fine", "u_neutral", "u_coarse", "label", "confidence",
+           "msf_arm", "msf")
 
 
 class Row(NamedTuple):

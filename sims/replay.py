@@ -20,8 +20,10 @@ gone, and republished they would pass for live services (``sims top``); name the
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import msgpack
 import zenoh
@@ -29,6 +31,7 @@ from pydantic import BaseModel
 
 from sims import keys
 from sims.bridge_dvrk.rosbag import is_rosbag, read_bag
+from sims.bus import Publisher
 from sims.codec import encode
 from sims.config import Settings
 from sims.errors import ConfigError, InputError
@@ -104,7 +107,7 @@ class BagFrames:
         self.topics = {self.topic}
         self.warnings = [f"dropped {n} {why}" for why, n in sorted(self.bag.dropped.items())]
 
-    def messages(self, select=None):  # noqa: ANN001, ANN201
+    def messages(self, select: Callable[[str], bool] | None = None) -> Iterator[_Record]:
         if select is None or select(self.topic):
             for f in self.bag.frames:
                 yield _Record(self.topic, f, f.header.stamp_ns)
@@ -132,9 +135,9 @@ def replay(settings: Settings, path: Path, rate: float = 1.0, as_fast_as_possibl
     install_signal_handlers(node.stop)
     with node:
         ns = node.ns
-        publishers: dict[str, zenoh.Publisher] = {}
+        publishers: dict[str, Publisher] = {}
 
-        def publisher(key: str) -> zenoh.Publisher:
+        def publisher(key: str) -> Publisher:
             if key not in publishers:
                 if as_fast_as_possible:
                     assert node.session is not None
@@ -155,7 +158,8 @@ def replay(settings: Settings, path: Path, rate: float = 1.0, as_fast_as_possibl
                 if first_log is None:
                     # the first message waits for a subscriber, then a lead for the routes
                     # to every other one: a message sent before its routes is lost
-                    wait_for_subscriber(node, publisher(keys.rebase(rec.topic, ns)))
+                    # a zenoh.Publisher, or a local-first one that answers matching_status as it does
+                    wait_for_subscriber(node, cast(zenoh.Publisher, publisher(keys.rebase(rec.topic, ns))))
                     start_ns = time.time_ns() + round(LEAD_S * 1e9)
                     node.serve_until(start_ns)
                     t0 = time.monotonic()

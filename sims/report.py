@@ -24,7 +24,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.ndimage import median_filter, uniform_filter1d
@@ -39,11 +39,15 @@ from sims.offline import Pipeline
 from sims.profiles import starting_model
 from sims.recording import MODEL_METADATA, SETTINGS_METADATA, RecordingReader
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
 LABEL_COLOURS = {"fine": "#2b83ba", "neutral": "#bdbdbd", "coarse": "#d7191c"}
 CLUTCH_COLOUR = "#fdae61"
 MAX_PLOT_POINTS = 20_000
 SMOOTH_S = 0.5  # the figures' smoothing window: per-sample memberships and labels flicker at 30-60 Hz
-CLUTCHLESS_FORMATS = {"jigsaws", "rosbag2 without a clutch topic"}  # sources without a clutch signal: its metrics are "not in this data"
+# sources without a clutch signal: its metrics are "not in this data"
+CLUTCHLESS_FORMATS = {"jigsaws", "rosbag2 without a clutch topic"}
 NOT_IN_DATA = "not in this data"
 
 
@@ -171,7 +175,7 @@ def _bag_trace(path: Path, settings: Settings) -> Trace:
                   {"sims": {"format": fmt, "rate_hz": str(bag.rate_hz)}}, {a: [] for a in ARMS})
 
 
-def _clean(x: Any) -> Any:
+def _clean(x: Any) -> Any:  # noqa: ANN401 - JSON of any shape, the same shape back
     """JSON-safe: NaN and inf become null."""
     if isinstance(x, float) and not math.isfinite(x):
         return None
@@ -249,16 +253,17 @@ def table(result: dict[str, Any]) -> str:
             f"min {_f(msf['min'], '.3f')}  max {_f(msf['max'], '.3f')}",
             f"  {'':<30}{'left':>14}{'right':>14}",
         ]
+        # each row's cell from one arm's metrics
         rows = [
-            ("follower path length (m)", lambda a: _f(arms[a]["path_length_m"], ".4f")),
-            ("mean squared jerk (m^2/s^6)", lambda a: _f(arms[a]["mean_squared_jerk_m2_s6"], ".4g")),
-            *[(f"time {name} (s)", (lambda n: lambda a: _f(arms[a]["time_in_label_s"][n], ".2f"))(name))
+            ("follower path length (m)", lambda m: _f(m["path_length_m"], ".4f")),
+            ("mean squared jerk (m^2/s^6)", lambda m: _f(m["mean_squared_jerk_m2_s6"], ".4g")),
+            *[(f"time {name} (s)", (lambda n: lambda m: _f(m["time_in_label_s"][n], ".2f"))(name))
               for name in LABELS],
-            ("MSF mean", lambda a: _f(arms[a]["msf"]["mean"], ".3f")),
-            ("MSF std", lambda a: _f(arms[a]["msf"]["std"], ".3f")),
-            ("MSF min .. max", lambda a: f"{_f(arms[a]['msf']['min'], '.3f')}..{_f(arms[a]['msf']['max'], '.3f')}"),
+            ("MSF mean", lambda m: _f(m["msf"]["mean"], ".3f")),
+            ("MSF std", lambda m: _f(m["msf"]["std"], ".3f")),
+            ("MSF min .. max", lambda m: f"{_f(m['msf']['min'], '.3f')}..{_f(m['msf']['max'], '.3f')}"),
         ]
-        lines += [f"  {name:<30}{cell('left'):>14}{cell('right'):>14}" for name, cell in rows]
+        lines += [f"  {name:<30}{cell(arms['left']):>14}{cell(arms['right']):>14}" for name, cell in rows]
     return "\n".join(lines)
 
 
@@ -292,7 +297,7 @@ def held_labels(t: np.ndarray, labels: np.ndarray) -> np.ndarray:
     return np.where(labels < 0, -1, out)
 
 
-def _bands(ax: Any, t: np.ndarray, values: np.ndarray, y: float, h: float, colours: dict[int, str]) -> None:
+def _bands(ax: Axes, t: np.ndarray, values: np.ndarray, y: float, h: float, colours: dict[int, str]) -> None:
     for value, start, width in _spans(t, values):
         if value in colours:
             ax.broken_barh([(start, width)], (y, h), color=colours[value], lw=0)
@@ -406,6 +411,7 @@ def plot_trajectory(tr: Trace, out: Path) -> None:
         ax.set_ylabel("y (mm)")
         ax.set_zlabel("z (mm)")
         ax.set_title(f"{a} follower (tool)")
+    assert mappable is not None  # one per arm: set
     fig.colorbar(mappable, ax=fig.axes, shrink=0.7, label="applied MSF (blue: small, precise; red: large, quick)")
     fig.suptitle("Follower trajectory coloured by the applied MSF")
     fig.savefig(out, dpi=110)
@@ -463,7 +469,7 @@ UNSET = {"msf_init": "msf_min", "m": "the model's", "weights": "the model's", "m
          "user": "none"}
 
 
-def _v(x: Any, key: str = "") -> str:
+def _v(x: object, key: str = "") -> str:
     if x is None:
         return UNSET.get(key, "-")
     if isinstance(x, float):
@@ -497,7 +503,10 @@ def _metrics_html(seg: dict[str, Any]) -> str:
          ", ".join(f"{k.replace('_', '-')} {_f(v, '.1%')}" for k, v in agree.items()) if agree
          else f"{NOT_IN_DATA} (only the simulator knows the true intent)"],
     ]
-    rows = [["follower path length", *(f"{_f(arms[a]['path_length_m'] * 100 if arms[a]['path_length_m'] is not None else None, '.1f')} cm" for a in ARMS)],
+    def cm(m: float | None) -> float | None:
+        return m * 100 if m is not None else None
+
+    rows = [["follower path length", *(f"{_f(cm(arms[a]['path_length_m']), '.1f')} cm" for a in ARMS)],
             ["mean squared jerk (m²/s⁶)", *(_f(arms[a]["mean_squared_jerk_m2_s6"], ".4g") for a in ARMS)]]
     for name in LABELS:
         rows.append([f"time {name}", *(_pct(arms[a]["time_in_label_s"][name], seg["task_completion_time_s"])
@@ -545,7 +554,8 @@ STYLE = ("body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;max-wid
          "padding-bottom:.2em;margin-top:1.6em}.note{color:#666;font-size:.9em;margin:.2em 0 .6em}"
          "table{border-collapse:collapse;margin:.4em 0 1em}td,th{padding:.25em .8em;border-bottom:1px solid #eee;"
          "text-align:left}table.num td:not(:first-child),table.num th:not(:first-child){text-align:right}"
-         "table.model td:nth-child(2),table.model th:nth-child(2){text-align:left}table.kv td:first-child{color:#555}img{max-width:100%;border:1px solid #ddd;margin:.4em 0}"
+         "table.model td:nth-child(2),table.model th:nth-child(2){text-align:left}table.kv td:first-child{color:#555}"
+         "img{max-width:100%;border:1px solid #ddd;margin:.4em 0}"
          ".warn{color:#a50}figure{margin:0 0 1.2em}figcaption{color:#555;font-size:.9em}"
          "details pre{background:#f6f6f6;padding:1em;overflow-x:auto;font-size:.85em}")
 
@@ -554,7 +564,8 @@ def _html(result: dict[str, Any], images: list[list[tuple[str, Path]]], text: st
           tr: Trace | None = None, settings: Settings | None = None) -> str:
     esc = html.escape
     meta = (tr.metadata.get("sims", {}) if tr is not None else {})
-    about = ", ".join(f"{k} {v}" for k, v in meta.items() if k in ("format", "source", "started", "namespace", "rate_hz"))
+    shown = ("format", "source", "started", "namespace", "rate_hz")
+    about = ", ".join(f"{k} {v}" for k, v in meta.items() if k in shown)
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'>",
         f"<title>SIMS report: {esc(Path(result['source']).name)}</title><style>{STYLE}</style></head><body>",

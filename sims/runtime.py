@@ -40,7 +40,7 @@ import zenoh
 from pydantic import BaseModel
 
 from sims import keys
-from sims.bus import Bus, Query, Reply, ZenohBus
+from sims.bus import Bus, Publisher, Query, Reply, ZenohBus
 from sims.codec import decode, encode
 from sims.config import DEFAULT_ENDPOINT, DEFAULT_SECURE_ENDPOINT, Settings
 from sims.errors import ConfigError, DecodeError
@@ -126,7 +126,8 @@ def zenoh_config(settings: Settings, service: str | None = None) -> zenoh.Config
             # queue and a longer wait ride out a scheduling hiccup; what our own
             # bounded queues drop is counted.
             conf.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
-            conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(WAIT_BEFORE_DROP_US))
+            conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+                              str(WAIT_BEFORE_DROP_US))
         if z.secure is not None and z.mode != "router":
             apply_tls(conf, z.secure, service)
     except ConfigError:
@@ -294,7 +295,7 @@ class Node:
         self._backoff = 0 if self._inline_budget_ns > 0 else SLOW_STEPS_BACKOFF
         self.queued = 0  # samples that went through the queue rather than inline
         self._failed: BaseException | None = None  # a handler that raised on Zenoh's thread
-        self._publishers: dict[str, Any] = {}
+        self._publishers: dict[str, Publisher] = {}
         self._declared: list[Any] = []
         self._timers: list[tuple[float, Callable[[], float | None]]] = []
         self._due: list[float] | None = None
@@ -339,7 +340,7 @@ class Node:
         self.session = None
 
     # wiring ----------------------------------------------------------------------
-    def publisher(self, key: str, express: bool = True) -> Any:
+    def publisher(self, key: str, express: bool = True) -> Publisher:
         """A publisher for ``key``. Express (no batching): the control loop wants each
         sample on the wire at once, not a batch later."""
         if key not in self._publishers:

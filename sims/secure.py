@@ -20,9 +20,13 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sims.errors import ConfigError
 from sims.topology import NAMES
+
+if TYPE_CHECKING:
+    import zenoh
 
 # the pipeline's services: each is an identity of its own in the router's access control
 SERVICES = tuple(sorted(NAMES))
@@ -60,7 +64,7 @@ def refuse_composition(secure: Path | None) -> None:
                           "one process share one session; run them as processes (sims up, not --in-process)")
 
 
-def apply_tls(conf, certs: Path, service: str | None) -> None:  # noqa: ANN001  (a zenoh.Config)
+def apply_tls(conf: zenoh.Config, certs: Path, service: str | None) -> None:
     """Mutual TLS with ``service``'s identity; the router's name is checked against its
     certificate (the host given to make-certs.sh)."""
     cert, key = certificate(certs, identity(service))

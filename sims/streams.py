@@ -32,9 +32,16 @@ starts afresh at most ``stale_timeout_s`` after its last accepted message.
 
 from __future__ import annotations
 
+import logging
 import os
 import secrets
 import socket
+from typing import TYPE_CHECKING, TypeVar
+
+if TYPE_CHECKING:
+    from sims.messages import Features, Intent, KinematicsFrame, ModelUpdate, Scale, Stats
+
+    M = TypeVar("M", KinematicsFrame, Features, Intent, Scale, ModelUpdate, Stats)  # a message with a header
 
 NEXT, RESTART = "next", "restart"
 SECOND_SOURCE, SEQ_JUMP, OUT_OF_ORDER = "second_source", "seq_jump", "out_of_order"
@@ -120,7 +127,7 @@ class StreamGate:
         return verdict
 
 
-def announce_second_source(log, service: str, ns: str, gate: SourceGate, refused: str) -> None:  # noqa: ANN001
+def announce_second_source(log: logging.Logger, service: str, ns: str, gate: SourceGate, refused: str) -> None:
     """One line when ``gate`` first refuses a second source in an episode."""
     if gate.announce:
         log.error("%s: a second source %r in namespace %r while following %r: its messages are refused "
@@ -128,6 +135,6 @@ def announce_second_source(log, service: str, ns: str, gate: SourceGate, refused
                   gate.source or "(unnamed)")
 
 
-def with_source(frame, source: str):  # noqa: ANN001, ANN201
+def with_source(frame: M, source: str) -> M:
     """``frame`` (any message with a header) stamped with its source's identity."""
     return frame.model_copy(update={"header": frame.header.model_copy(update={"source": source})})

@@ -188,7 +188,8 @@ class Supervisor:
         self._check = check
         self._tmp = tempfile.TemporaryDirectory(prefix="sims-up-")
         config = Path(self._tmp.name) / "settings.json"
-        config.write_text(settings.model_dump_json(exclude_unset=True))  # unset stays unset: a zenoh config file keeps its say
+        # unset stays unset: a zenoh config file keeps its say
+        config.write_text(settings.model_dump_json(exclude_unset=True))
         self.children = [
             # a replay bridge is done at the end of its recording
             Child(i.name, [sys.executable, "-m", "sims", "run", *i.argv(), "--config", str(config)],
@@ -304,7 +305,8 @@ def in_process_services(settings: Settings, impls: list[str] | None = None, sour
                         input_path: Path | None = None, trainer: bool = False) -> list[tuple[str, Any, dict]]:
     """The same instances as :func:`service_commands`, as (name, main, kwargs) for a
     :class:`~sims.runtime.Composition`; the bridge last, so its first frames find the rest."""
-    return [(i.name, i.spec.load(), i.kwargs) for i in reversed(instances(settings, impls, source, input_path, trainer))]
+    return [(i.name, i.spec.load(), i.kwargs)
+            for i in reversed(instances(settings, impls, source, input_path, trainer))]
 
 
 def up_in_process(settings: Settings, impls: list[str] | None = None, duration_s: float | None = None,

@@ -16,9 +16,9 @@ import statistics
 import sys
 import time
 from collections import Counter, deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, TextIO
+from typing import TextIO
 
 import msgpack
 import zenoh
@@ -100,7 +100,7 @@ def key_patterns(ns: str, given: list[str] | None) -> list[str]:
     return patterns
 
 
-def decode_any(key: str, payload: bytes) -> BaseModel | Any:
+def decode_any(key: str, payload: bytes) -> object:
     """The message on ``key`` as its model, or the plain msgpack object for an untyped
     key; DecodeError otherwise."""
     model = keys.message_type(key)
@@ -112,14 +112,14 @@ def decode_any(key: str, payload: bytes) -> BaseModel | Any:
         raise DecodeError("msgpack", f"not a msgpack payload ({type(exc).__name__})") from None
 
 
-def as_json(message: BaseModel | Any) -> str:
+def as_json(message: object) -> str:
     if isinstance(message, BaseModel):
         return message.model_dump_json()
     return json.dumps(message, default=repr)
 
 
-def _run_for(node: Node, tap: Tap, duration_s: float | None, on_sample, stop_after=None,  # noqa: ANN001
-             on_idle=None) -> None:  # noqa: ANN001
+def _run_for(node: Node, tap: Tap, duration_s: float | None, on_sample: Callable[[Sample], object],
+             stop_after: Callable[[], bool] | None = None, on_idle: Callable[[], object] | None = None) -> None:
     """Hand each sample to ``on_sample`` until the duration, a signal or ``stop_after()``;
     ``on_idle()`` runs at least every 50 ms."""
     install_signal_handlers(node.stop)

@@ -75,6 +75,12 @@ def test_pipeline_measurement_counts_every_scale() -> None:
     assert min(r.latency_us) > 0 and max(r.latency_us) < 1e6
 
 
+def test_pipeline_with_fused_arms_counts_every_scale_one_process_an_arm() -> None:
+    r = live.pipeline("processes", 100.0, 1.0, free_port(), fuse_arms=True)
+    assert r.sent == 100 and r.received == r.sent
+    assert [c["service"] for c in r.cpu] == ["arm-left", "arm-right", "msf-arbiter"]
+
+
 def test_subscriber_cost_measures_each_kind() -> None:
     r = live.subscriber_cost(60.0, 1.0, free_port())
     assert r.received == r.sent == 60  # the relay among them put every frame on

@@ -315,10 +315,10 @@ def test_a_burst_of_sigterms_stops_a_service_rather_than_hanging_it() -> None:
             assert p.stdout.readline().strip() == "up"
             time.sleep(0.2)  # in its loop, handlers installed
 
-            def send() -> None:
+            def send(pid: int = p.pid) -> None:
                 for _ in range(2000):
                     try:
-                        os.kill(p.pid, signal.SIGTERM)
+                        os.kill(pid, signal.SIGTERM)
                     except ProcessLookupError:
                         return
 

@@ -80,7 +80,7 @@ def test_the_same_recording_replayed_twice_gives_fresh_scales_both_times(bus, tm
         for attempt in range(2):
             n0, k0 = len(watch.scales), len(frames)
             replay = bus.start("run", "bridge", "--source", "replay", "--input", str(recording))
-            assert watch.wait_for(lambda: replay.poll() is not None, 30)
+            assert watch.wait_for(lambda replay=replay: replay.poll() is not None, 30)
             watch.serve(0.5)
             assert len(frames) - k0 == n, (attempt, len(frames) - k0)
             fresh = [(t, s) for t, s in zip(watch.scale_times[n0:], watch.scales[n0:]) if not s.failsafe]
@@ -302,7 +302,7 @@ def test_an_mcap_replayed_twice_by_sims_replay_gives_fresh_scales_both_times(bus
         for attempt in range(2):
             k0 = len(arrived)
             p = bus.start("replay", str(mcap))
-            assert watch.wait_for(lambda: p.poll() is not None, 30)
+            assert watch.wait_for(lambda p=p: p.poll() is not None, 30)
             watch.serve(0.5)
             assert p.returncode == 0, bus.output(p)
             got = arrived[k0:]

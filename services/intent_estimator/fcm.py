@@ -21,9 +21,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 # the model store is the core's (sims/model.py); named here too for this module's readers
-from sims.model import FEATURES, load_model, validate_model  # noqa: F401
+from sims.model import FEATURES, load_model, validate_model  # noqa: F401 - named here, see above
 
 
 def memberships(x: float, centers: tuple[float, float, float], m: float) -> tuple[float, float, float]:
@@ -59,7 +60,7 @@ def _ratio_pow(a: float, b: float, p: float) -> float:
         return math.inf
 
 
-def memberships_batch(x: np.ndarray, centers, m: float) -> np.ndarray:  # noqa: ANN001
+def memberships_batch(x: np.ndarray, centers: ArrayLike, m: float) -> np.ndarray:
     """Vectorised :func:`memberships`: x of shape (n,) -> (n, 3)."""
     c = np.asarray(centers, dtype=float)
     d = np.abs(np.asarray(x, dtype=float)[:, None] - c[None, :])

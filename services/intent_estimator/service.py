@@ -65,7 +65,8 @@ class EstimatorService(Service):
             self.dropped["invalid_estimate"] += 1
             if not self._warned:
                 self._warned = True
-                log.error("estimator %s/%s: an estimate not sent: %s", self.arm, self.impl, self.state.estimator.problem)
+                log.error("estimator %s/%s: an estimate not sent: %s", self.arm, self.impl,
+                          self.state.estimator.problem)
             return None
         self.last = intent
         self.estimated += 1

@@ -6,7 +6,7 @@ validated (finite, ordered, distinct) before anyone may use it.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import skfuzzy
@@ -15,8 +15,12 @@ from sims.errors import ModelRejected
 from sims.model import FEATURES, FIT_M, FIT_WEIGHTS, FcmModel, fit_defaults, validate_model
 from sims.services.trainer.selection import select_sequences
 
+if TYPE_CHECKING:
+    from sims.config import Settings
 
-def fit_feature(x: np.ndarray, m: float = 2.0, seed: int = 0, error: float = 1e-6, maxiter: int = 1000) -> tuple[tuple[float, float, float], float]:
+
+def fit_feature(x: np.ndarray, m: float = 2.0, seed: int = 0, error: float = 1e-6,
+                maxiter: int = 1000) -> tuple[tuple[float, float, float], float]:
     """Three sorted 1-D centres of ``x`` and the fuzzy partition coefficient."""
     data = np.asarray(x, dtype=float).reshape(1, -1)
     cntr, _u, _u0, _d, _jm, _p, fpc = skfuzzy.cluster.cmeans(data, c=3, m=m, error=error, maxiter=maxiter, seed=seed)
@@ -58,7 +62,8 @@ def accept(model: FcmModel, min_fpc: float = 0.5, min_separation: float = 1e-3) 
     return model
 
 
-def refit(sequences: list[np.ndarray], settings, version: int, provenance: dict[str, Any] | None = None) -> FcmModel:  # noqa: ANN001
+def refit(sequences: list[np.ndarray], settings: Settings, version: int,
+          provenance: dict[str, Any] | None = None) -> FcmModel:
     """Fit on the sequences chosen by the newest-M-plus-retained-fraction rule; accept."""
     t = settings.trainer
     m, weights = fit_defaults(settings)

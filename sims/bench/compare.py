@@ -48,7 +48,8 @@ def losses(result: dict) -> dict[str, int]:
 
 def table(old: dict, new: dict) -> Table:
     t = Table(title=f"change from the bench of {old.get('machine', {}).get('date', '?')} "
-                    f"to {new.get('machine', {}).get('date', '?')} (ratios within each run; change = now / earlier: below 1 is better, but for offline above 1)")
+                    f"to {new.get('machine', {}).get('date', '?')} (ratios within each run; "
+                    "change = now / earlier: below 1 is better, but for offline above 1)")
     for c in ("what", "earlier", "now", "change"):
         t.add_column(c, justify="left" if c == "what" else "right")
     a, b = ratios(old), ratios(new)

@@ -16,6 +16,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -62,7 +63,8 @@ def _proc_rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def drive(put, rate_hz: float, seconds: float, cpu_pids: dict[str, int] | None = None) -> tuple[int, list[dict]]:  # noqa: ANN001
+def drive(put: Callable[[bytes], object], rate_hz: float, seconds: float,
+          cpu_pids: dict[str, int] | None = None) -> tuple[int, list[dict]]:
     """The source: WARMUP_S then ``seconds`` of two-arm frames at ``rate_hz``, each stamped
     as it is put (``put(bytes)``); the CPU of ``cpu_pids`` over the measured part.
     Returns the frames sent after the warm-up and the CPU figures."""
@@ -146,8 +148,8 @@ class Bench:
         r.mode = mode
         return r
 
-    def run(self, session: zenoh.Session, in_key: str, out_key: str, ready, seconds: float,  # noqa: ANN001
-            cpu_pids: dict[str, int] | None = None) -> Result:
+    def run(self, session: zenoh.Session, in_key: str, out_key: str, ready: Callable[[zenoh.Session], bool],
+            seconds: float, cpu_pids: dict[str, int] | None = None) -> Result:
         got: list[tuple[int, bytes]] = []
         # stamped on Zenoh's own thread, the moment the scale arrives (no Python hand-off)
         def arrived(s: zenoh.Sample) -> None:

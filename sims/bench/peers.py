@@ -54,7 +54,8 @@ CYCLONE_URI = (
 def missing(system: str) -> str | None:
     """Why ``system`` cannot run here, or None."""
     if system == "cyclonedds":
-        return None if find_spec("cyclonedds") else "the Python package cyclonedds is not installed (pip install 'sims[bench]')"
+        return (None if find_spec("cyclonedds")
+                else "the Python package cyclonedds is not installed (pip install 'sims[bench]')")
     if system == "dora":
         if not find_spec("dora"):
             return "the Python package dora-rs is not installed (pip install 'sims[bench]')"
@@ -115,7 +116,7 @@ def cyclone_relays(domain: int, hops: list[str], stop: threading.Event) -> list:
             keep.append(dp)
         writer = DataWriter(dp, Topic(dp, b, Blob, qos=qos), qos=qos)
 
-        def on_data(reader, writer=writer) -> None:  # noqa: ANN001
+        def on_data(reader, writer=writer) -> None:  # noqa: ANN001 - Cyclone's, its binding imported only for a Cyclone peer
             for s in reader.take(N=64):
                 if isinstance(s, Blob):  # not an instance's end (a writer gone)
                     writer.write(s)
@@ -126,7 +127,7 @@ def cyclone_relays(domain: int, hops: list[str], stop: threading.Event) -> list:
             continue
         reader = DataReader(dp, Topic(dp, a, Blob, qos=qos), qos=qos)
 
-        def pump(reader=reader, writer=writer) -> None:  # noqa: ANN001
+        def pump(reader=reader, writer=writer) -> None:  # noqa: ANN001 - Cyclone's, as on_data
             while not stop.is_set():
                 for s in reader.take_iter(timeout=duration(milliseconds=200)):
                     if isinstance(s, Blob):
@@ -166,7 +167,8 @@ def cyclone(mode: str, rate_hz: float, seconds: float, port: int) -> live.Result
     pids = json.dumps({name: p.pid for name, p in zip(argvs, procs)})
     source = subprocess.Popen([sys.executable, "-m", "sims.bench.peers", "cyclone-source", str(domain), hops[0],
                                str(rate_hz), str(seconds), pids],
-                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, text=True)
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env,
+                              text=True)
     try:
         dp = DomainParticipant(domain)
         got: list[tuple[int, bytes]] = []

@@ -163,7 +163,7 @@ def msf_colour(msf: float | None, lo: float, hi: float) -> dict[str, float]:
     return {"r": r, "g": g, "b": b, "a": 1.0}
 
 
-def _json(obj: Any) -> bytes:
+def _json(obj: object) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
 
@@ -194,7 +194,7 @@ class ViewChannels:
         out += [(keys.view(ns, "scene"), _foxglove("foxglove.SceneUpdate")), (keys.view(ns, "health"), _sims(Health))]
         return out
 
-    def records(self, key: str, message: BaseModel | Any, log_time_ns: int) -> list[Record]:
+    def records(self, key: str, message: object, log_time_ns: int) -> list[Record]:
         """The records of one message received on ``key``."""
         if not isinstance(message, BaseModel):  # a key SIMS does not type
             return [Record(key, SCHEMALESS, _json(message), log_time_ns)]

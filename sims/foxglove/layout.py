@@ -1,8 +1,8 @@
 """The SIMS layout for Foxglove and Lichtblick (docs/foxglove/sims-layout.json).
 
 Written in the layout file format both apps import (``configById`` + a ``layout``
-mosaic tree of panel ids, a panel's title in ``foxglovePanelTitle``, as Foxglove's "Import from file" and Lichtblick's layout menu
-take it); the newer format of ``foxglove.layouts`` in Foxglove's SDK is not read by
+mosaic tree of panel ids, a panel's title in ``foxglovePanelTitle``, as Foxglove's "Import from file"
+and Lichtblick's layout menu take it); the newer format of ``foxglove.layouts`` in Foxglove's SDK is not read by
 Lichtblick. Message paths name their topic as the apps do (``sims/default/msf.msf_left``:
 a topic of ``[a-zA-Z0-9_/-]`` needs no quotes).
 
@@ -48,9 +48,10 @@ def _series(value: str, label: str, colour: str | None = None) -> dict[str, Any]
 
 
 def _plot(title: str, series: list[dict[str, Any]], lo: float | None = None, hi: float | None = None) -> dict[str, Any]:
-    cfg: dict[str, Any] = {"foxglovePanelTitle": title, "paths": series, "showXAxisLabels": True, "showYAxisLabels": True,
-                           "showLegend": True, "legendDisplay": "top", "showPlotValuesInLegend": True,
-                           "isSynced": True, "xAxisVal": "timestamp", "followingViewWidth": 30}
+    cfg: dict[str, Any] = {"foxglovePanelTitle": title, "paths": series,
+                           "showXAxisLabels": True, "showYAxisLabels": True, "showLegend": True,
+                           "legendDisplay": "top", "showPlotValuesInLegend": True, "isSynced": True,
+                           "xAxisVal": "timestamp", "followingViewWidth": 30}
     if lo is not None:
         cfg["minYValue"] = lo
     if hi is not None:
@@ -58,7 +59,7 @@ def _plot(title: str, series: list[dict[str, Any]], lo: float | None = None, hi:
     return cfg
 
 
-def _split(first: Any, second: Any, direction: str, percent: float = 50) -> dict[str, Any]:
+def _split(first: object, second: object, direction: str, percent: float = 50) -> dict[str, Any]:
     return {"first": first, "second": second, "direction": direction, "splitPercentage": percent}
 
 
@@ -101,7 +102,8 @@ def layout(ns: str = "default", impl: str = "fcm") -> dict[str, Any]:
                                 "divisions": 25, "lineWidth": 0.5, "color": "#248eff40",
                                 "position": [0, 0, -0.15], "rotation": [0, 0, 0], "order": 1}},
         },
-        "Table!health": {"foxglovePanelTitle": "Service health", "topicPath": path(keys.view(ns, "health"), "services")},
+        "Table!health": {"foxglovePanelTitle": "Service health",
+                         "topicPath": path(keys.view(ns, "health"), "services")},
         "Plot!steps": _plot("Step time p99 (µs)", [
             _series(path(keys.stats_channel(ns, "feature-extractor", a), "step_us_p99"), f"features {a}")
             for a in ARMS
@@ -134,7 +136,7 @@ def topics(doc: dict[str, Any]) -> set[str]:
     """Every topic a layout reads (quoted in message paths, or a 3-D panel's topic key)."""
     found: set[str] = set()
 
-    def walk(x: Any) -> None:
+    def walk(x: object) -> None:
         if isinstance(x, dict):
             for k, v in x.items():
                 if k == "topics" and isinstance(v, dict):

@@ -60,7 +60,8 @@ class LiveServices:
             self._comp = comp = Composition(s, freeze=False).__enter__()
             session = comp.session
             assert session is not None
-            self._sub = session.declare_subscriber(keys.msf(ns), zenoh.handlers.Callback(self._on_scale, indirect=False))
+            self._sub = session.declare_subscriber(keys.msf(ns),
+                                                   zenoh.handlers.Callback(self._on_scale, indirect=False))
             self._pub = session.declare_publisher(keys.kinematics(ns), express=True)
             services = in_process_services(s, source="none", trainer=False)
 
@@ -104,8 +105,8 @@ class LiveServices:
     def _wait_ready(self, session: zenoh.Session, ns: str) -> None:
         """Every subscription on the way declared, and the arbiter settled at msf_min."""
         impl = self.settings.arbiter_estimator
-        probes = [session.declare_publisher(k) for k in
-                  [keys.kinematics(ns), *(keys.features(ns, a) for a in ARMS), *(keys.intent(ns, a, impl) for a in ARMS)]]
+        probed = [keys.kinematics(ns), *(keys.features(ns, a) for a in ARMS), *(keys.intent(ns, a, impl) for a in ARMS)]
+        probes = [session.declare_publisher(k) for k in probed]
         deadline = time.monotonic() + self.timeout_s
         try:
             # zenoh's stub types matching_status as bool; it is a MatchingStatus

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from sims.study.config import KnotTyingSection, PegTransferSection, StudyConfig, SuturingSection
 
@@ -92,7 +93,7 @@ class Task:
     rcm: dict[str, Vec] = field(default_factory=lambda: dict(RCM))
 
 
-def _g(arm: str, target: Vec, tol: float, kind: str, what: str, **kw) -> Goal:  # noqa: ANN003
+def _g(arm: str, target: Vec, tol: float, kind: str, what: str, **kw: Any) -> Goal:
     return Goal(arm, (float(target[0]), float(target[1]), float(target[2])), tol, kind, what, **kw)
 
 
@@ -195,7 +196,7 @@ def knot_tying(c: KnotTyingSection) -> Task:
     lay it on the incision; a surgeon's knot is a double throw, then a single."""
     wt, gt = c.waypoint_tolerance, c.grasp_tolerance
     p_right = (0.0, 0.0, 0.012)  # the right jaw waits over the incision for the wraps
-    shaft = tuple(p_right[i] - RCM["right"][i] for i in range(3))
+    shaft = (p_right[0] - RCM["right"][0], p_right[1] - RCM["right"][1], p_right[2] - RCM["right"][2])
     u, v = _perpendicular_basis(shaft)  # wraps circle the right instrument's shaft
     steps: list[Step] = []
     for t, wraps in enumerate(c.throws):
@@ -204,7 +205,8 @@ def knot_tying(c: KnotTyingSection) -> Task:
         for w in range(wraps):
             for j in range(c.wrap_points):
                 th = 2.0 * math.pi * (j + 1) / c.wrap_points
-                off = tuple(c.wrap_radius * (math.cos(th) * u[i] + math.sin(th) * v[i]) for i in range(3))
+                cs, sn, r = math.cos(th), math.sin(th), c.wrap_radius
+                off = (r * (cs * u[0] + sn * v[0]), r * (cs * u[1] + sn * v[1]), r * (cs * u[2] + sn * v[2]))
                 steps.append(_one(_g("left", off, wt * 0.75, "fine", f"throw {t + 1}: wrap {w + 1}",
                                      relative_to="right")))
         steps += [
