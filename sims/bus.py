@@ -148,8 +148,19 @@ class _LocalFirstPublisher:
             fn(payload)
         self.pub.put(payload)
 
+    @property
+    def matching_status(self) -> object:  # as Zenoh's (a replay waits for a subscriber): local ones count
+        if any(e.fn is not None and intersects(e.key, self.key) for e in self.bus._local):
+            return _Matching(True)
+        return self.pub.matching_status  # type: ignore[attr-defined]
+
     def undeclare(self) -> None:
         self.pub.undeclare()
+
+
+@dataclass
+class _Matching:
+    matching: bool
 
 
 def intersects(a: str, b: str) -> bool:

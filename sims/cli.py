@@ -115,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", metavar="ENDPOINT", help=topology.ROBOT_HELP)
     p.add_argument("--in-process", action="store_true",
                    help="every service in this one process, still over Zenoh (as ROS 2 composable nodes)")
+    p.add_argument("--fuse-arms", action="store_true",
+                   help="each arm's feature extractor and estimators in one process (one hop fewer per arm; "
+                        "with --in-process nothing changes: every service shares one process already)")
     _common(p)
 
     p = sub.add_parser("bench", help="measure throughput, latency against the Zenoh floor, CPU; write bench.json")
@@ -339,7 +342,7 @@ def dispatch(args: argparse.Namespace) -> int:
         if settings.zenoh.secure is not None:  # before anything starts: one identity a process, each one's certificate
             from sims.secure import SERVICES, check, refuse_composition
 
-            refuse_composition(settings.zenoh.secure if args.in_process else None)
+            refuse_composition(settings.zenoh.secure if args.in_process or args.fuse_arms else None)
             absent = {"bridge": args.source == "none", "trainer": not args.trainer}
             check(settings.zenoh.secure, [s for s in SERVICES if not absent.get(s)])
 
@@ -356,7 +359,7 @@ def dispatch(args: argparse.Namespace) -> int:
             sys.stderr.flush()
             os._exit(code)
         return up(settings, args.impl, args.duration, trainer=args.trainer, source=args.source,
-                  input_path=args.input if args.source != "none" else None)
+                  input_path=args.input if args.source != "none" else None, fuse_arms=args.fuse_arms)
     if args.command == "bench":
         from sims.bench import main as bench
 

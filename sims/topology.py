@@ -51,6 +51,9 @@ class ServiceSpec:
     args: tuple[Arg, ...] = ()
     per: Literal["one", "source", "arm", "arm_impl"] = "one"
     optional: bool = False  # sims up starts it only when asked (the trainer: --no-trainer turns it off)
+    # a composition, not a service of its own: these services of one arm in one process
+    # (``sims up --fuse-arms``); on the bus they stay themselves (their keys, tokens, stats)
+    composes: tuple[str, ...] = ()
 
     def load(self) -> Callable[..., None]:
         module, _, function = self.main.partition(":")
@@ -69,13 +72,18 @@ SERVICES: tuple[ServiceSpec, ...] = (
         Arg("--arm", "arm", {"required": True, "choices": ARM_CHOICES}),
         Arg("--impl", "impl", {"default": "fcm", "help": "estimator implementation (fcm, speed, fixed, ...)"}),
     ), per="arm_impl"),
+    ServiceSpec("arm", "sims.arm:main", "one arm's feature extractor and its estimators in one process", (
+        Arg("--arm", "arm", {"required": True, "choices": ARM_CHOICES}),
+        Arg("--impl", "impls", {"action": "append",
+                                "help": "estimator implementations, repeatable (default: the arbiter's)"}),
+    ), per="arm", composes=("feature-extractor", "intent-estimator")),
     ServiceSpec("msf-arbiter", "sims.services.msf_arbiter.service:main", "the MSF from both arms' intents"),
     ServiceSpec("trainer", "sims.services.trainer.service:main", "online refits, hot-swapped into the estimators",
                 optional=True),
 )
 
 BY_NAME = {s.name: s for s in SERVICES}
-NAMES = tuple(BY_NAME)
+NAMES = tuple(s.name for s in SERVICES if not s.composes)  # the names on the bus (a composition has none)
 
 
 @dataclass(frozen=True)
@@ -91,7 +99,9 @@ class Instance:
         out = [self.spec.name]
         for a in self.spec.args:
             value = self.kwargs.get(a.dest)
-            if a.kwarg and value is not None:
+            if a.kwarg and isinstance(value, list):
+                out += [x for v in value for x in (a.flag, str(v))]
+            elif a.kwarg and value is not None:
                 out += [a.flag, str(value)]
         return out
 
@@ -102,12 +112,20 @@ def impls_of(settings: Settings, impls: list[str] | None = None) -> list[str]:
 
 
 def instances(settings: Settings, impls: list[str] | None = None, source: str = "sim",
-              input_path: Path | None = None, trainer: bool = False) -> list[Instance]:
+              input_path: Path | None = None, trainer: bool = False, fuse_arms: bool = False) -> list[Instance]:
     """Every instance ``sims up`` runs, in the table's order. ``source="none"``: no
-    bridge (the kinematics come from elsewhere: sims replay, a bench)."""
+    bridge (the kinematics come from elsewhere: sims replay, a bench). ``fuse_arms``:
+    each arm's extractor and estimators as one process (the ``arm`` composition)."""
     out: list[Instance] = []
+    fused = {name for s in SERVICES if s.composes for name in s.composes} if fuse_arms else set()
     for spec in SERVICES:
         if (spec.per == "source" and source == "none") or (spec.optional and not trainer):
+            continue
+        if spec.name in fused or (spec.composes and not fuse_arms):
+            continue
+        if spec.composes:
+            out += [Instance(f"{spec.name}-{arm}", spec, {"arm": arm, "impls": impls_of(settings, impls)})
+                    for arm in settings.arms]
             continue
         if spec.per == "one":
             out.append(Instance(spec.name, spec, {}))

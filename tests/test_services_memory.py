@@ -405,3 +405,51 @@ def test_a_trainers_refit_reaches_the_estimator_and_the_profile_in_memory(tmp_pa
     assert trainer.service.report()["left_accepted"] == 1
     est.close()
     trainer.close()
+
+
+def test_a_fused_arm_is_its_services_on_one_bus_with_their_drops_swaps_and_the_arbiters_fail_safe() -> None:
+    """``sims up --fuse-arms`` (sims/arm.py): an arm's extractor and estimators in one
+    process are the same instances as separate ones (the topology's), each decoding what
+    it takes: the offline trace, the same drops, hot swap in every estimator of the arm,
+    the arbiter failing safe when the arm goes quiet."""
+    from sims.arm import parts
+
+    s = settings(seed=3, stale_timeout_s=0.3)
+    fused = [i for i in instances(s, ["speed"], source="none", fuse_arms=True)]
+    assert [i.name for i in fused] == ["arm-left", "arm-right", "msf-arbiter"]
+    assert fused[0].argv() == ["arm", "--arm", "left", "--impl", "fcm", "--impl", "speed"]
+    separate = instances(s, ["speed"], source="none")
+    arms = [i for f in fused if f.spec.composes for i in parts(s, f.kwargs["arm"], f.kwargs["impls"])]
+    assert sorted((i.name, i.kwargs["arm"], i.kwargs.get("impl")) for i in arms) == sorted(
+        (i.name, i.kwargs["arm"], i.kwargs.get("impl")) for i in separate if i.spec.name != "msf-arbiter")
+
+    frames = list(closed_loop_sim(s, 4.0))
+    offline = Pipeline(s)
+    expected = {row.seq: row.msf for f in frames for row in offline.step(f)}
+    bus = MemoryBus()
+    classes = {"feature-extractor": ExtractorService, "intent-estimator": EstimatorService}
+    wired = {i.name: Wired(classes[i.spec.name](s, **i.kwargs), bus, stale_timeout_s=0.3) for i in reversed(arms)}
+    arbiter = Wired(ArbiterService(s), bus, stale_timeout_s=0.3)
+    for f in frames:
+        bus.put(keys.kinematics(NS), encode(f))
+    live = {sc.header.seq: sc.msf for sc in (decode(p, Scale) for p in bus.sent_on(keys.msf(NS)))}
+    assert set(expected) <= set(live) and all(live[q] == expected[q] for q in expected)
+    assert all(not w.service.dropped for w in wired.values())
+
+    last = frames[-1].header.seq
+    bus.put(keys.kinematics(NS), encode(frame(last + 1, stale=True)))  # the extractor drops it: no estimate
+    bus.put(keys.features(NS, "left"), b"\x81\xa1x\x01")  # a hostile features payload: each estimator counts it
+    assert wired["feature-extractor-left"].service.dropped == {"stale": 1}
+    assert wired["intent-estimator-left-fcm"].service.dropped == {"schema": 1}
+    assert wired["intent-estimator-left-speed"].service.dropped == {"schema": 1}
+
+    v1 = load_model()
+    nxt = v1.model_copy(update={"version": v1.version + 1})
+    bus.put(keys.model(NS, "left"), encode(ModelUpdate(header=header(nxt.version), arm="left", model=nxt)))
+    assert wired["intent-estimator-left-fcm"].service.state.swaps == 1  # the arm's fcm took it
+
+    failsafe = len([sc for sc in arbiter.sent(keys.msf(NS), Scale) if sc.failsafe])
+    arbiter.run_queued(0.6)  # the arms quiet: the arbiter ramps down on its own
+    assert len([sc for sc in arbiter.sent(keys.msf(NS), Scale) if sc.failsafe]) > failsafe
+    for w in [*wired.values(), arbiter]:
+        w.close()

@@ -132,7 +132,7 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
     steps: list[tuple[str, float]] = [("offline throughput", 40.0)]
     for mode in MODES:
         for rate in rates:
-            n = 3 + sum(reasons[(s, mode)] is None for s in peers.SYSTEMS)
+            n = 3 + sum(reasons[(s, mode)] is None for s in peers.SYSTEMS) + (mode == "processes")
             steps += [(f"live {mode} {rate:g} Hz", runs * n * (SECONDS[rate] + live.WARMUP_S + start_s))]
     steps += [("subscriber cost", runs * (SECONDS[60.0] + live.WARMUP_S + start_s))]
     steps += [(f"scale, {n} pipelines via {via}", SCALE_SECONDS + live.WARMUP_S + start_s + 2 * n)
@@ -172,7 +172,7 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
         for mode in MODES:
             for rate in rates:
                 name = f"live {mode} {rate:g} Hz"
-                pipes, floors, shaped = [], [], []
+                pipes, floors, shaped, fused = [], [], [], []
                 others: dict[str, list] = {s: [] for s in peers.SYSTEMS if reasons[(s, mode)] is None}
                 failed: dict[str, list[str]] = {}
                 for k in range(runs):
@@ -181,6 +181,9 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                     floors.append(live.floor(mode, rate, SECONDS[rate], port))
                     step(name, f"run {k + 1}/{runs}: the pipeline")
                     pipes.append(live.pipeline(mode, rate, SECONDS[rate], port + 1))
+                    if mode == "processes":  # sims up --fuse-arms: one hop fewer per arm (in one process, no change)
+                        step(name, f"run {k + 1}/{runs}: the pipeline, arms fused")
+                        fused.append(live.pipeline(mode, rate, SECONDS[rate], port + 5, fuse_arms=True))
                     step(name, f"run {k + 1}/{runs}: shaped floor")
                     shaped.append(live.floor(mode, rate, SECONDS[rate], port + 2, topology="pipeline"))
                     for j, system in enumerate(others):
@@ -192,12 +195,15 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                             others[system].append(r)
                         except Exception as exc:  # noqa: BLE001 - a peer's failure is a figure too
                             failed.setdefault(system, []).append(f"{type(exc).__name__}: {exc}")
-                    port += 5
+                    port += 6
                 entry = {"rate_hz": rate, "mode": mode, **_latency(pipes),
                          "max_us": round(statistics.median(max(r.latency_us) for r in pipes)),
                          **_latency(floors, "floor_"), **_latency(shaped, "shaped_floor_")}
                 entry["p99_ratio"] = round(entry["p99_us"] / entry["floor_p99_us"], 2)
                 entry["p99_ratio_shaped"] = round(entry["p99_us"] / entry["shaped_floor_p99_us"], 2)
+                if fused:  # beside the default (separate services), from the same rounds
+                    entry.update(_latency(fused, "fused_"))
+                    entry["fused_max_us"] = round(statistics.median(max(r.latency_us) for r in fused))
                 for system in peers.SYSTEMS:
                     if others.get(system):
                         pe = _peer_entry(system, mode, rate, others[system])
@@ -205,6 +211,8 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                             pe["failed_runs"] = failed[system]
                         result["peers"].append(pe)
                         entry[f"p99_ratio_{system}"] = round(entry["p99_us"] / pe["p99_us"], 2)
+                        if fused:
+                            entry[f"fused_p99_ratio_{system}"] = round(entry["fused_p99_us"] / pe["p99_us"], 2)
                     else:
                         why = reasons[(system, mode)] or "every run failed: " + "; ".join(failed.get(system, []))
                         result["peers"].append({"system": system, "mode": mode, "rate_hz": rate, "not_run": why})
@@ -212,6 +220,8 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
                 if rate in (60.0, 1000.0):
                     for rs in (pipes, floors, shaped):  # the services, then the floors' relays, same run
                         result["cpu"] += _cpu_medians(rs, mode, rate)
+                    if fused:
+                        result["cpu"] += _cpu_medians(fused, "processes_fused", rate)
                 done(name)
         step("subscriber cost")
         subs = [live.subscriber_cost(60.0, SECONDS[60.0], port + k) for k in range(runs)]
@@ -287,8 +297,17 @@ def render(result: dict) -> Table:
                   f"{e['p50_us']} / {e['p99_us']} / {e['max_us']}  (lost {lost} of {e['sent']})",
                   f"{e['floor_p50_us']} / {e['floor_p99_us']}", f"p99 {e['p99_ratio']}x",
                   f"{e['shaped_floor_p50_us']} / {e['shaped_floor_p99_us']}", f"p99 {e['p99_ratio_shaped']}x", *cells)
+        if "fused_p99_us" in e:  # the same rounds, each arm's extractor and estimator in one process
+            lost = e["fused_sent"] - e["fused_received"]
+            ratios = [c for s in SYSTEMS
+                      for c in ("", f"p99 {e[f'fused_p99_ratio_{s}']}x" if f"fused_p99_ratio_{s}" in e else "")]
+            t.add_row(f"live {e['rate_hz']:g} Hz {e['mode']}, arms fused, p50 / p99 / max us",
+                      f"{e['fused_p50_us']} / {e['fused_p99_us']} / {e['fused_max_us']}"
+                      f"  (lost {lost} of {e['fused_sent']})",
+                      "", f"p99 {round(e['fused_p99_us'] / e['floor_p99_us'], 2)}x", "", "", *ratios)
     for c in result["cpu"]:
-        t.add_row(f"cpu {c['service']} ({c['mode']}) at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}% , {c['rss_mb']} MB", "", "")
+        t.add_row(f"cpu {c['service']} ({c['mode']}) at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}% , {c['rss_mb']} MB",
+                  "", "")
     for c in result.get("subscriber_cpu", []):
         t.add_row(f"cpu {c['service']} at {c['rate_hz']:g} Hz", f"{c['cpu_pct']}%", "", "")
     for s in result.get("scale", []):

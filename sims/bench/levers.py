@@ -1,5 +1,5 @@
 """The levers the profile named, each measured alone, before and after side by side in
-one run (interleaved): ``python -m sims.bench.levers decode|hops|switch [RUNS]``.
+one run (interleaved): ``python -m sims.bench.levers decode|hops|switch|fuse|local [RUNS]``.
 
 - ``decode``: a native one-pass decoder for the hot message (msgspec, a KinematicsFrame
   with the same rules: fields, shapes, ranges, the schema version, finite numbers)
@@ -11,6 +11,10 @@ one run (interleaved): ``python -m sims.bench.levers decode|hops|switch [RUNS]``
 - ``switch``: the interpreter's switch interval (5 ms by default: a thread that wants the
   interpreter lock may wait that long for one that holds it), 5 ms against 0.5 ms, for
   the pipeline itself at 100 Hz and 1 kHz, in processes and in one process.
+- ``fuse``: one hop fewer per arm: the pipeline as processes, separate against
+  fused (``sims up --fuse-arms``), at 100 Hz and 1 kHz.
+- ``local``: in one process, a hop through Zenoh (same session) against a direct call,
+  alone and for the pipeline (``sims up --in-process``) at 100 Hz and 1 kHz.
 """
 
 from __future__ import annotations
@@ -148,7 +152,96 @@ def switch_lever(runs: int = 3) -> dict:
     return result
 
 
-LEVERS = {"decode": decode_lever, "hops": hops_lever, "switch": switch_lever}
+def _summary(v: list[tuple[float, float, int, float]]) -> dict:
+    return {"p50_us": round(statistics.median(x[0] for x in v)), "p99_us": round(statistics.median(x[1] for x in v)),
+            "p50s_us": [round(x[0]) for x in v], "p99s_us": [round(x[1]) for x in v], "lost": sum(x[2] for x in v),
+            "cpu_pct": round(statistics.median(x[3] for x in v), 1), "load": [round(x, 2) for x in os.getloadavg()]}
+
+
+def fuse_lever(runs: int = 3) -> dict:
+    """One hop fewer per arm: the pipeline's services as processes, separate (5: the
+    default) against fused (``sims up --fuse-arms``: an arm's extractor and estimator in
+    one process; 3), interleaved, the order alternating from run to run. In one process
+    the fusion changes nothing (every hop is already within one session): not run."""
+    result = {}
+    for rate, seconds in ((100.0, 5.0), (1000.0, 4.0)):
+        got: dict[str, list] = {"separate": [], "fused": []}
+        for k in range(runs):
+            for name in (("separate", "fused") if k % 2 == 0 else ("fused", "separate")):
+                r = live.pipeline("processes", rate, seconds, free_port(), fuse_arms=name == "fused")
+                got[name].append((_pct(r.latency_us, 0.5), _pct(r.latency_us, 0.99), r.sent - r.received,
+                                  sum(c["cpu_pct"] for c in r.cpu)))
+        for name, v in got.items():
+            result[f"processes {rate:g} Hz, {name}"] = _summary(v)
+    return result
+
+
+def local_lever(runs: int = 3) -> dict:
+    """In one process (``sims up --in-process``), what a hop between two services costs
+    in Zenoh against a direct call: a put of a pipeline payload (the features) to a
+    subscriber of the same session (Zenoh runs the subscriber's callback within the put,
+    on the putting thread: no wire serialisation, no socket) against calling that
+    callback with the bytes; and the consumer's decode of the same bytes beside it
+    (what delivering the object itself would skip, and the validation that must stay)."""
+    import zenoh
+
+    from sims.messages import Features
+
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    f = Features(header=Header(seq=1, stamp_ns=time.time_ns(), source="sim-1"), arm="left", f1=0.3, f2=0.6, f3=0.2)
+    payload = encode(f)
+    got: list[bytes] = []
+    with zenoh.open(conf) as session:
+        def arrived(sample: zenoh.Sample) -> None:
+            got.append(sample.payload.to_bytes())
+
+        session.declare_subscriber("bench/local", zenoh.handlers.Callback(arrived, indirect=False))
+        pub = session.declare_publisher("bench/local", express=True)
+        time.sleep(0.3)
+        ways = {"zenoh put, same session": lambda: pub.put(payload),
+                "direct call": lambda: got.append(payload),
+                "decode of the features (kept either way)": lambda: decode(payload, Features)}
+
+        def timed(fn, cold: bool) -> tuple[float, float]:  # noqa: ANN001
+            out = []
+            for _ in range(300 if cold else 5000):
+                if cold:
+                    time.sleep(0.01)
+                t = time.perf_counter_ns()
+                fn()
+                out.append((time.perf_counter_ns() - t) / 1000)
+            return statistics.median(out), _pct(out, 0.99)
+
+        result = {}
+        for cold in (False, True):
+            per: dict[str, list] = {k: [] for k in ways}
+            for _ in range(runs):
+                for name, fn in ways.items():
+                    per[name].append(timed(fn, cold))
+            for name, v in per.items():
+                result[f"{'cold (every 10 ms)' if cold else 'hot'}, {name}"] = {
+                    "p50_us": round(statistics.median(x[0] for x in v), 2),
+                    "p99_us": round(statistics.median(x[1] for x in v), 2)}
+    # the pipeline in one process, its in-process hops through Zenoh against delivered
+    # directly (sims.bus.LocalFirstBus, every key still put on Zenoh), interleaved
+    for rate, seconds in ((100.0, 5.0), (1000.0, 4.0)):
+        pipes: dict[str, list] = {"through zenoh": [], "direct": []}
+        for k in range(runs):
+            for name in (("through zenoh", "direct") if k % 2 == 0 else ("direct", "through zenoh")):
+                os.environ["SIMS_LOCAL_FIRST"] = "1" if name == "direct" else "0"
+                r = live.pipeline("in_process", rate, seconds, free_port())
+                pipes[name].append((_pct(r.latency_us, 0.5), _pct(r.latency_us, 0.99), r.sent - r.received,
+                                    sum(c["cpu_pct"] for c in r.cpu)))
+        for name, v in pipes.items():
+            result[f"in_process {rate:g} Hz, in-process hops {name}"] = _summary(v)
+    os.environ.pop("SIMS_LOCAL_FIRST", None)
+    return result
+
+
+LEVERS = {"decode": decode_lever, "hops": hops_lever, "switch": switch_lever, "fuse": fuse_lever,
+          "local": local_lever}
 
 
 def main(argv: list[str]) -> int:
