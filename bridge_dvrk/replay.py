@@ -12,15 +12,17 @@ gives its kinematics channel. The ``.kin`` format is retired (``sims import kin`
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
 from sims.config import DvrkSettings, Settings
 from sims.errors import InputError
-from sims.messages import ArmKinematics, Header, KinematicsFrame, Side
+from sims.messages import ArmKinematics, Header, KinematicsFrame, Rot9, Side
 
 JIGSAWS_COLUMNS = 76
 JIGSAWS_RATE_HZ = 30.0
@@ -36,13 +38,13 @@ def _side(row: list[float], o: int) -> Side:
     )
 
 
-def _nearest_rotation(m: list[float]) -> tuple[float, ...]:
+def _nearest_rotation(m: list[float]) -> Rot9:
     """JIGSAWS's matrices are orthonormal to about 1e-3 only (rounded in the files): the
     nearest rotation, as a dVRK's quaternion gives it, so that a trial and a ROS 2 bag of
     it (poses as quaternions) have the same tool axis."""
     from scipy.spatial.transform import Rotation  # about 0.3 s: for JIGSAWS only, not the sim bridge
 
-    return tuple(float(v) for v in Rotation.from_matrix(np.reshape(m, (3, 3))).as_matrix().reshape(9))
+    return cast(Rot9, tuple(float(v) for v in Rotation.from_matrix(np.reshape(m, (3, 3))).as_matrix().reshape(9)))
 
 
 def _stamp_ns(k: int, rate_hz: float) -> int:
@@ -85,7 +87,8 @@ def read_jigsaws(path: Path | str) -> list[KinematicsFrame]:
 
 def _jigsaws_frame(row: list[float], k: int) -> KinematicsFrame:
     def arm(leader: str, follower: str) -> ArmKinematics:
-        return ArmKinematics.model_construct(leader=_side(row, _OFFSETS[leader]), follower=_side(row, _OFFSETS[follower]),
+        return ArmKinematics.model_construct(leader=_side(row, _OFFSETS[leader]),
+                                             follower=_side(row, _OFFSETS[follower]),
                                              following=True, gripper=row[_OFFSETS[leader] + 18])
 
     return KinematicsFrame.model_construct(
@@ -146,7 +149,7 @@ def at_source_rate(settings: Settings, frames: list[KinematicsFrame]) -> Setting
 
 def nominal_rate_hz(frames: list[KinematicsFrame]) -> float | None:
     """The source's own rate: one over the median period of the frames' stamps."""
-    periods = sorted(b.header.stamp_ns - a.header.stamp_ns for a, b in zip(frames, frames[1:]))
+    periods = sorted(b.header.stamp_ns - a.header.stamp_ns for a, b in itertools.pairwise(frames))
     periods = [p for p in periods if p > 0]
     if not periods:
         return None

@@ -15,6 +15,7 @@ import logging
 import queue
 import time
 from collections import Counter
+from typing import cast
 
 from sims import keys
 from sims.bridge_dvrk.assembler import FrameAssembler
@@ -24,7 +25,7 @@ from sims.bridge_dvrk.scale_sink import ScaleSink
 from sims.bridge_dvrk.service import ScaleInput
 from sims.config import Settings
 from sims.errors import DecodeError
-from sims.messages import LABELS, Intent, Scale
+from sims.messages import LABELS, Arm, Intent, Scale
 from sims.runtime import Composition, Node, Percentiles, install_signal_handlers, instance_name
 from sims.streams import new_source_id, with_source
 
@@ -38,7 +39,7 @@ class RosInputs:
     """Decoded robot samples into the assembler and the sinks, counted per topic."""
 
     def __init__(self, settings: Settings, link: RobotLink, assembler: FrameAssembler,
-                 sinks: dict[str | None, ScaleSink], node: Node) -> None:
+                 sinks: dict[Arm | None, ScaleSink], node: Node) -> None:
         self.d = settings.dvrk
         self.link = link
         self.assembler = assembler
@@ -54,7 +55,9 @@ class RosInputs:
         state.received[topic.name] += 1
         try:
             if self._reader is None or self._reader.cdr is not self.link.cdr:
-                self._reader = DvrkReader(self.link.cdr, self.link.scheme)
+                cdr, scheme = self.link.cdr, self.link.scheme
+                assert cdr is not None and scheme is not None  # samples arrive once the link has both
+                self._reader = DvrkReader(cdr, scheme)
             value, stamp_ns = self._reader.read(topic, key, payload)
             if stamp_ns is not None:
                 lag_s = time.time_ns() * 1e-9 - stamp_ns * 1e-9
@@ -72,7 +75,7 @@ class RosInputs:
             # set_scale, both teleops' scales are that one sink's)
             sink = self.sinks.get(topic.arm) or self.sinks.get(None)
             if sink is not None:
-                sink.readback(value, arrived)
+                sink.readback(cast(float, value), arrived)  # a scale topic's value: its float
             node.extra[f"scale_readback_{topic.arm}"] = value
         elif topic.role == "console_scale":
             node.extra["console_scale"] = value  # the console's echo of a request, not what was applied
@@ -112,7 +115,7 @@ class RosBridge:
         self.assembler = FrameAssembler(d.input_timeout_s)
         self.sinks = {t.arm: ScaleSink(settings.msf_min, settings.msf_max, d.deadband, d.set_scale_rate_hz,
                                        d.scale_tolerance, d.readback_settle_s) for t in topics.set_scale}
-        self.pairs = {"left": f"{d.left_mtm}_{d.left_psm}", "right": f"{d.right_mtm}_{d.right_psm}"}
+        self.pairs: dict[Arm, str] = {"left": f"{d.left_mtm}_{d.left_psm}", "right": f"{d.right_mtm}_{d.right_psm}"}
         self.inbox: queue.Queue[InboxItem] = queue.Queue(maxsize=settings.queue_size)
         self.link = RobotLink(d, source, topics, self.to_inbox)
         self.inputs = RosInputs(settings, self.link, self.assembler, self.sinks, node)
@@ -140,7 +143,7 @@ class RosBridge:
         except queue.Full:
             self.node.drop("queue_full")
 
-    def following(self, arm: str | None) -> bool:
+    def following(self, arm: Arm | None) -> bool:
         """A teleop follows (an arm's), or any does (the console's set_scale)."""
         if arm is not None:
             return self.assembler.is_following(arm)

@@ -101,11 +101,16 @@ def main(
 
         ros_bridge.main(settings, source, duration_s, composition)
         return
-    recorded = read_frames(input_path, settings.dvrk) if source == "replay" else None  # a bad file fails before going live
+    # a bad file fails before going live
+    recorded = read_frames(input_path, settings.dvrk) if source == "replay" and input_path is not None else None
     with Node(settings, "bridge", instance_name(source), composition) as node:
         source_id = node.extra["source"] = new_source_id(source)
         scale = ScaleInput(settings, source_id, node.drop)
-        node.subscribe(keys.msf(node.ns), Scale, scale.on_scale)
+
+        def on_scale(s: Scale) -> None:
+            scale.on_scale(s)  # its verdict (False: not this bridge's, dropped) is the ROS bridge's to use
+
+        node.subscribe(keys.msf(node.ns), Scale, on_scale)
         kinematics = keys.kinematics(node.ns)
         pub = node.publisher(kinematics)
         if recorded is not None:

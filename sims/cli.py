@@ -16,8 +16,8 @@ from typing import Any, get_origin
 
 from pydantic import BaseModel
 
-from sims.config import Settings, load_settings, parse_assignment, settings_json
 from sims import topology
+from sims.config import Settings, load_settings, parse_assignment, settings_json
 from sims.errors import ConfigError, InputError, SimsError
 
 
@@ -72,10 +72,10 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         # there counts as set (a zenoh config file keeps its say over the rest)
         base = load_settings(args.config).model_dump(exclude_unset=True)
         for group, values in nested.items():
-            field = Settings.model_fields.get(group)
-            grouped = get_origin(field.annotation) is dict if field is not None else False
-            if field is None or not (grouped or isinstance(field.annotation, type)
-                                     and issubclass(field.annotation, BaseModel)):
+            spec = Settings.model_fields.get(group)
+            grouped = get_origin(spec.annotation) is dict if spec is not None else False
+            if spec is None or not (grouped or (isinstance(spec.annotation, type)
+                                                and issubclass(spec.annotation, BaseModel))):
                 raise ConfigError(f"setting '{group}': not a group of settings (in --set {group}.…)")
             overrides[group] = _merged(base.get(group, {}), values)
     return load_settings(args.config, **overrides)
@@ -124,7 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("bench.json"))
     p.add_argument("--runs", type=int, default=3, help="runs per live configuration (medians are reported)")
     p.add_argument("--quick", action="store_true", help="100 Hz and 1 kHz only, one run, scale to 2, no trainer part")
-    p.add_argument("--compare", type=Path, metavar="OLD.json", help="then print the change from that earlier run (ratios)")
+    p.add_argument("--compare", type=Path, metavar="OLD.json",
+                   help="then print the change from that earlier run (ratios)")
     _common(p, zenoh=False)
 
     p = sub.add_parser("router", help="run a Zenoh router (for machines without zenohd)")
@@ -294,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # `sims topics echo KEY | head`: the reader has gone, not an error
-        sys.stdout = open(os.devnull, "w")
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - stdout for the rest of the process
         return 0
     except OSError as exc:  # a full disk, a permission: one line, the file and the reason
         where = f"{exc.filename}: " if exc.filename else ""
@@ -387,9 +388,7 @@ def dispatch(args: argparse.Namespace) -> int:
 
         return train(settings, args.recordings)
     if args.command == "demo":
-        from sims.demo import demo
-
-        from sims.demo import default_recording_path
+        from sims.demo import default_recording_path, demo
 
         record = (args.record_path or default_recording_path()) if args.record else None
         return demo(settings, args.duration, quiet=args.quiet, json_out=args.json, record=record)

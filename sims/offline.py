@@ -27,7 +27,7 @@ COLUMNS = ("seq", "t", "arm", "f1", "f2", "f3", "u_fine", "u_neutral", "u_coarse
 class Row(NamedTuple):
     seq: int
     t: float
-    arm: str
+    arm: Arm
     f1: float
     f2: float
     f3: float

@@ -33,7 +33,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
 from mcap.reader import make_reader
@@ -49,6 +49,10 @@ from sims.config import settings_json
 from sims.errors import InputError, SimsError
 from sims.messages import KinematicsFrame
 from sims.profiles import starting_model
+
+if TYPE_CHECKING:
+    from sims.config import Settings
+    from sims.foxglove.channels import Record
 
 log = logging.getLogger("sims")
 
@@ -71,7 +75,7 @@ def json_schema(model: type[BaseModel]) -> dict[str, Any]:
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", **schema}
 
 
-def _plain(node: Any, defs: dict[str, Any]) -> Any:
+def _plain(node: Any, defs: dict[str, Any]) -> Any:  # noqa: ANN401 - a JSON schema's node, any shape
     if isinstance(node, list):
         return [_plain(x, defs) for x in node]
     if not isinstance(node, dict):
@@ -118,7 +122,8 @@ class RecordingWriter:
         self.path = Path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb" if overwrite else "xb")  # x: fails if it exists, atomically
+            # x: fails if it exists, atomically; held for the writer's life (close)
+            self._file = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115 - held, closed by close()
         except FileExistsError:
             raise InputError(refuse_overwrite(self.path)) from None
         except OSError as exc:
@@ -143,7 +148,7 @@ class RecordingWriter:
     def _channel(self, key: str, model: type[BaseModel] | None) -> int:
         channel = self._channels.get(key)
         if channel is None:
-            if model not in self._schemas:
+            if model is not None and model not in self._schemas:  # None: schemaless, id 0
                 data = json.dumps(json_schema(model), separators=(",", ":")).encode()
                 self._schemas[model] = self._writer.register_schema(schema_name(model), SCHEMA_ENCODING, data)
             channel = self._writer.register_channel(key, MESSAGE_ENCODING, self._schemas[model])
@@ -153,7 +158,7 @@ class RecordingWriter:
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.add_metadata(name, values)
 
-    def write_record(self, record: Any, log_time_ns: int) -> None:
+    def write_record(self, record: Record, log_time_ns: int) -> None:
         """A viewer record (:class:`sims.foxglove.channels.Record`): its topic, schema and
         JSON as given, so a recording has the channels of the live Foxglove view."""
         channel = self._channels.get(record.topic)
@@ -201,11 +206,11 @@ class RecordingWriter:
         self._file.close()
 
 
-def write_settings_metadata(writer: RecordingWriter, settings: Any) -> None:
+def write_settings_metadata(writer: RecordingWriter, settings: Settings) -> None:
     """The effective settings and each arm's starting model (the estimators' own
     choice), as the report shows them."""
     writer.add_metadata(SETTINGS_METADATA, {"json": settings_json(settings)})
-    models = {}
+    models: dict[str, str] = {}
     for arm in settings.arms:
         try:
             models[arm] = starting_model(settings, arm).model_dump_json()
@@ -397,7 +402,7 @@ def recover(src: Path | str, dst: Path | str, overwrite: bool = False) -> tuple[
     if dst.exists() and dst.resolve() == Path(src).resolve():
         raise InputError(f"{dst}: recover writes a new file; give another name than the input")
     try:
-        f = open(dst, "wb" if overwrite else "xb")
+        f = open(dst, "wb" if overwrite else "xb")  # noqa: SIM115 - the with below closes it; opened apart for its errors
     except FileExistsError:
         raise InputError(refuse_overwrite(dst)) from None
     except OSError as exc:
@@ -421,7 +426,8 @@ def recover(src: Path | str, dst: Path | str, overwrite: bool = False) -> tuple[
                         sid = schema_ids[key]
                     cid = channel_ids[rec.topic] = writer.register_channel(
                         channel.topic, channel.message_encoding, sid, dict(channel.metadata))
-                writer.add_message(cid, log_time=rec.log_time_ns, data=rec.message,
+                data = cast(bytes, rec.message)  # decode=False: the message's bytes as stored
+                writer.add_message(cid, log_time=rec.log_time_ns, data=data,
                                    publish_time=rec.publish_time_ns, sequence=n & 0xFFFFFFFF)
                 n += 1
             if n == 0:
@@ -458,7 +464,9 @@ def refuse_kin(path: Path) -> None:
 def read_kinematics(path: Path | str) -> list[KinematicsFrame]:
     """The kinematics channel of a recording (any namespace), in receive order."""
     reader = RecordingReader(path)
-    frames = [r.message for r in reader.messages(lambda t: keys.message_type(t) is KinematicsFrame)]
+    # the kinematics keys' messages decode to KinematicsFrame
+    frames = cast("list[KinematicsFrame]",
+                  [r.message for r in reader.messages(lambda t: keys.message_type(t) is KinematicsFrame)])
     if not frames:
         raise InputError(f"{path}: no kinematics frames in the recording{reader.why()}")
     return frames

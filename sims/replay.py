@@ -23,7 +23,6 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
 
 import msgpack
 import zenoh
@@ -80,9 +79,10 @@ class KeySelector:
         return hit
 
 
-def wait_for_subscriber(node: Node, pub: zenoh.Publisher, timeout_s: float = MATCH_TIMEOUT_S) -> bool:
+def wait_for_subscriber(node: Node, pub: Publisher, timeout_s: float = MATCH_TIMEOUT_S) -> bool:
     end = time.time_ns() + timeout_s * 1e9
-    # zenoh's stub types matching_status as bool; it is a MatchingStatus (.matching)
+    # a zenoh.Publisher's matching_status (its stub says bool; it is a MatchingStatus with
+    # .matching), or a local-first publisher's, which answers the same (sims.bus)
     while not pub.matching_status.matching and time.time_ns() < end and not node.stop.is_set():  # type: ignore[attr-defined]
         node.serve_until(time.time_ns() + 20_000_000)
     return pub.matching_status.matching  # type: ignore[attr-defined]
@@ -158,8 +158,7 @@ def replay(settings: Settings, path: Path, rate: float = 1.0, as_fast_as_possibl
                 if first_log is None:
                     # the first message waits for a subscriber, then a lead for the routes
                     # to every other one: a message sent before its routes is lost
-                    # a zenoh.Publisher, or a local-first one that answers matching_status as it does
-                    wait_for_subscriber(node, cast(zenoh.Publisher, publisher(keys.rebase(rec.topic, ns))))
+                    wait_for_subscriber(node, publisher(keys.rebase(rec.topic, ns)))
                     start_ns = time.time_ns() + round(LEAD_S * 1e9)
                     node.serve_until(start_ns)
                     t0 = time.monotonic()

@@ -61,14 +61,18 @@ class ServiceSpec:
 
 
 SERVICES: tuple[ServiceSpec, ...] = (
-    ServiceSpec("bridge", "sims.bridge_dvrk.service:main", "the dVRK bridge: a source's frames out, the MSF to the robot", (
+    ServiceSpec("bridge", "sims.bridge_dvrk.service:main",
+                "the dVRK bridge: a source's frames out, the MSF to the robot", (
         Arg("--source", "source", {"default": "sim", "choices": SOURCES}),
-        Arg("--input", "input_path", {"type": Path, "help": "recording for --source replay (JIGSAWS .txt, .mcap or a ROS 2 bag)"}),
+        Arg("--input", "input_path",
+            {"type": Path, "help": "recording for --source replay (JIGSAWS .txt, .mcap or a ROS 2 bag)"}),
         Arg("--robot", "robot", {"metavar": "ENDPOINT", "help": ROBOT_HELP}, kwarg=False),
     ), per="source"),
-    ServiceSpec("feature-extractor", "sims.services.feature_extractor.service:main", "one arm's features from the kinematics",
+    ServiceSpec("feature-extractor", "sims.services.feature_extractor.service:main",
+                "one arm's features from the kinematics",
                 (Arg("--arm", "arm", {"required": True, "choices": ARM_CHOICES}),), per="arm"),
-    ServiceSpec("intent-estimator", "sims.services.intent_estimator.service:main", "one arm's intent, one implementation", (
+    ServiceSpec("intent-estimator", "sims.services.intent_estimator.service:main",
+                "one arm's intent, one implementation", (
         Arg("--arm", "arm", {"required": True, "choices": ARM_CHOICES}),
         Arg("--impl", "impl", {"default": "fcm", "help": "estimator implementation (fcm, speed, fixed, ...)"}),
     ), per="arm_impl"),
@@ -136,7 +140,8 @@ def instances(settings: Settings, impls: list[str] | None = None, source: str = 
             if spec.per == "arm":
                 out.append(Instance(f"{spec.name}-{arm}", spec, {"arm": arm}))
             else:
-                out += [Instance(f"{spec.name}-{arm}-{i}", spec, {"arm": arm, "impl": i}) for i in impls_of(settings, impls)]
+                out += [Instance(f"{spec.name}-{arm}-{i}", spec, {"arm": arm, "impl": i})
+                        for i in impls_of(settings, impls)]
     return out
 
 

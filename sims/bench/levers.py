@@ -101,7 +101,8 @@ def decode_lever(runs: int = 3) -> dict:
                 got[name].append(timed(fn, cold))
         for name, v in got.items():
             result[f"{'cold' if cold else 'hot'}, {name}"] = {
-                "p50_us": round(statistics.median(x[0] for x in v), 1), "p99_us": round(statistics.median(x[1] for x in v), 1)}
+                "p50_us": round(statistics.median(x[0] for x in v), 1),
+                "p99_us": round(statistics.median(x[1] for x in v), 1)}
     return result
 
 

@@ -36,7 +36,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from sims.messages import ARMS
+from sims.messages import ARMS, Arm, Phase
 from sims.study.config import OperatorSection, TeleopSection
 from sims.study.tasks import SELF, Goal, Task
 
@@ -196,12 +196,13 @@ class Operator:
         return {a: s.carrying for a, s in self.arms.items()}
 
     @property
-    def phase(self) -> str:
+    def phase(self) -> Phase:
         """Ground truth for the frame: clutch, else the finest kind being worked on."""
         if self.clutch:
             return "clutch"
         kinds = {s.goal.kind for s in self.arms.values() if s.goal is not None and s.mode != "done"}
-        for kind in ("fine", "neutral", "coarse"):
+        finest_first: tuple[Phase, ...] = ("fine", "neutral", "coarse")
+        for kind in finest_first:
             if kind in kinds:
                 return kind
         return "neutral"
@@ -272,7 +273,7 @@ class Operator:
             s = self.arms[goal.arm]
             s.goal, s.mode = goal, "plan"
 
-    def target(self, arm: str, tips: dict[str, Vec]) -> list[float]:
+    def target(self, arm: Arm, tips: dict[str, Vec]) -> list[float]:
         goal = self.arms[arm].goal
         assert goal is not None
         base = (0.0, 0.0, 0.0)
@@ -283,7 +284,7 @@ class Operator:
         z_extra = self.p.clearance_m if goal.clearance else 0.0
         return [base[0] + goal.target[0], base[1] + goal.target[1], base[2] + goal.target[2] + z_extra]
 
-    def _reached(self, arm: str, tips: dict[str, Vec]) -> bool:
+    def _reached(self, arm: Arm, tips: dict[str, Vec]) -> bool:
         s = self.arms[arm]
         assert s.goal is not None
         g, tip = self.target(arm, tips), tips[arm]
@@ -303,7 +304,7 @@ class Operator:
     def _fitts(self, distance: float, tolerance: float) -> float:
         return self.fitts_a + self.fitts_b * math.log2(1.0 + distance / (2.0 * tolerance))
 
-    def _plan(self, arm: str, t: float, tips: dict[str, Vec], msf: float) -> None:
+    def _plan(self, arm: Arm, t: float, tips: dict[str, Vec], msf: float) -> None:
         s, hand, p = self.arms[arm], self.hands[arm], self.p
         assert s.goal is not None
         if self._reached(arm, tips):

@@ -55,8 +55,8 @@ def metrics_figure(result, path: Path) -> None:  # noqa: ANN001
         for ax, (key, label, unit) in zip(row_axes, METRICS):
             c = cmp_task.get(key)
             rel = key == "msj" and c is not None and small is not None
-            sim_ref = table[task][small][key]["mean"] if rel else 1.0
-            pub_ref = c["paper"][small]["mean"] if rel else 1.0
+            sim_ref = table[task][small][key]["mean"] if rel and small is not None else 1.0
+            pub_ref = c["paper"][small]["mean"] if rel and c is not None else 1.0
             for j, name in enumerate(names):
                 colour = CONDITION_COLOURS[j % len(CONDITION_COLOURS)]
                 st = table[task][name][key]
@@ -165,7 +165,8 @@ def collisions_figure(result, path: Path) -> None:  # noqa: ANN001
     """A row per task: the applied MSF in the 2 s before each collision, aligned on it
     (thin: each event, up to 60; thick: the mean), per condition; the share of the
     colliding arm's labels that were coarse over the same 2 s (conditions whose MSF
-    moves); and the collisions by object and goal per condition. From each trial's collision context (sims/study/analysis.py)."""
+    moves); and the collisions by object and goal per condition. From each trial's collision context
+    (sims/study/analysis.py)."""
     plt = _pyplot()
     tasks = list(result.config.study.tasks)
     names = [c.name for c in result.conditions]

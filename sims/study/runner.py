@@ -33,7 +33,7 @@ from sims import metrics
 from sims.config import Settings, load_settings
 from sims.errors import ConfigError, ModelRejected
 from sims.estimators import create
-from sims.messages import ARMS, SCHEMA_VERSION, ArmKinematics, FcmModel, Header, KinematicsFrame, Side
+from sims.messages import ARMS, SCHEMA_VERSION, Arm, ArmKinematics, FcmModel, Header, KinematicsFrame, Phase, Side
 from sims.model import fit_defaults
 from sims.offline import Pipeline
 from sims.services.feature_extractor.features import FeatureExtractor
@@ -96,7 +96,7 @@ class Trace:
     tips: dict[str, np.ndarray]
     msf: np.ndarray
     clutch: np.ndarray
-    phase: list[str]
+    phase: list[Phase]
     collisions: list[tuple[float, str, str]]
     labels: dict[str, np.ndarray] = field(default_factory=dict)  # per arm and sample: 0 fine .. 2 coarse, -1 none
     goals: dict[str, list[tuple[str, str]]] = field(default_factory=dict)  # per arm and sample: (goal, its kind)
@@ -130,7 +130,7 @@ class Trial:
 
 
 def _frame(seq: int, stamp_ns: int, hands: dict, hand_vel: dict, teleop: Teleop, clutch: bool,
-           phase: str) -> KinematicsFrame:
+           phase: Phase) -> KinematicsFrame:
     arms = []
     for a in ARMS:
         rot = teleop.rotation(a)
@@ -160,7 +160,13 @@ def run_trial(task: Task, participant: Participant, condition: Condition, config
     fixed = condition.fixed_msf
     moving = use_pipeline if use_pipeline is not None else fixed is None
     with ExitStack() as stack:
-        step, msf = _stepper(settings, model, live, stack) if moving else (None, fixed)
+        step: Step | None
+        if moving:
+            step, msf = _stepper(settings, model, live, stack)
+        elif fixed is None:  # before, a None MSF failed somewhere in the loop
+            raise ValueError(f"{condition.name}: use_pipeline=False needs a condition with a fixed MSF")
+        else:
+            step, msf = None, fixed
         extractors = {a: FeatureExtractor.from_settings(a, settings) for a in ARMS} if features is not None else None
         period_ns = round(1e9 / settings.rate_hz)
         dt = period_ns * 1e-9
@@ -218,7 +224,7 @@ def run_trial(task: Task, participant: Participant, condition: Condition, config
             clutches=metrics.clutch_events(trace.t, trace.clutch)[0],
             time_s=metrics.completion_time(trace.t),
             path_length_m=sum(metrics.path_length(trace.tips[a]) for a in ARMS),
-            msj=None if any(j is None for j in jerks) else float(np.mean(jerks)),
+            msj=None if any(j is None for j in jerks) else float(np.mean([j for j in jerks if j is not None])),
             msf_mean=stats["mean"], msf_min=float(trace.msf.min()), msf_max=float(trace.msf.max()),
             submovements=operator.submovements,
             collision_context=collision_context(trace),
@@ -232,7 +238,7 @@ def _goal_of(operator: Operator, arm: str) -> tuple[str, str]:
     return ("", "") if goal is None else (goal.what, goal.kind)
 
 
-Step = Callable[[KinematicsFrame], tuple[float, dict[str, int], dict[str, float]]]
+Step = Callable[[KinematicsFrame], tuple[float, dict[Arm, int], dict[Arm, float]]]
 
 
 def _stepper(settings: Settings, model: FcmModel | None, live: bool, stack: ExitStack) -> tuple[Step, float]:
@@ -249,7 +255,7 @@ def _stepper(settings: Settings, model: FcmModel | None, live: bool, stack: Exit
         estimators = {a: e.with_model(model) or e for a, e in estimators.items()}
     pipeline = Pipeline(settings, estimators)
 
-    def step(frame: KinematicsFrame) -> tuple[float, dict[str, int], dict[str, float]]:
+    def step(frame: KinematicsFrame) -> tuple[float, dict[Arm, int], dict[Arm, float]]:
         rows = pipeline.step(frame)
         return pipeline.arbiter.msf, {r.arm: r.label for r in rows}, {r.arm: r.msf_arm for r in rows}
 
@@ -322,7 +328,7 @@ def run_study(settings: Settings, config: StudyConfig, extra_conditions: dict[st
     start = time.perf_counter()
     conditions = default_conditions(settings, config, extra_conditions)
     by_name = {c.name: c for c in conditions}
-    tasks = {name: build_task(name, config) for name in config.study.tasks}
+    tasks: dict[str, Task] = {name: build_task(name, config) for name in config.study.tasks}
     people = participants(config)
     trials: list[Trial] = []
     examples: dict[tuple[str, str], Trace] = {}

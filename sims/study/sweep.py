@@ -30,6 +30,7 @@ from sims.errors import ConfigError, InputError
 from sims.study import runner
 from sims.study.config import TASK_NAMES, StudyConfig
 from sims.study.plots import _pyplot
+from sims.study.tasks import Task
 
 
 def parse_sweep(texts: list[str]) -> dict[str, list[Any]]:
@@ -58,7 +59,7 @@ def parse_sweep(texts: list[str]) -> dict[str, list[Any]]:
     return out
 
 
-def _nested(key: str, value: Any) -> dict[str, Any]:
+def _nested(key: str, value: object) -> dict[str, Any]:
     head, _, rest = key.partition(".")
     return {head: _nested(rest, value) if rest else value}
 
@@ -120,7 +121,7 @@ def _run(job: _Job) -> list[dict[str, Any]]:
     model = None
     if config.study.calibration_trials and cond.fixed_msf is None:
         model = runner.calibrate(person, settings, config, runner.build_task("peg_transfer", config)).model
-    tasks = {name: runner.build_task(name, config) for name in config.study.tasks}
+    tasks: dict[str, Task] = {name: runner.build_task(name, config) for name in config.study.tasks}
     practice = config.study.calibration_trials
     out = []
     for index, (task, name, rep) in enumerate(runner.schedule(config, conditions, person.index)):

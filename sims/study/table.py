@@ -63,11 +63,12 @@ def paper_row(condition, small: float, large: float) -> str | None:  # noqa: ANN
 def ordering(means: dict[str, float | None]) -> tuple[tuple[str, ...], ...] | None:
     """Conditions from lowest to highest mean, equal means grouped: ``{a: 1, b: 0, c: 1}``
     -> ``(("b",), ("a", "c"))``. None if a mean is missing."""
-    if any(v is None for v in means.values()):
+    known = {k: v for k, v in means.items() if v is not None}
+    if len(known) < len(means):
         return None
     groups: list[list[str]] = []
-    for name, value in sorted(means.items(), key=lambda kv: kv[1]):
-        if groups and means[groups[-1][0]] == value:
+    for name, value in sorted(known.items(), key=lambda kv: kv[1]):
+        if groups and known[groups[-1][0]] == value:
             groups[-1].append(name)
         else:
             groups.append([name])
@@ -78,12 +79,14 @@ def ordering_agrees(sim: dict[str, float | None], paper: dict[str, float | None]
     """Every pair of conditions the paper orders strictly (a < b) is ordered the same way
     in the simulation (strictly); a pair the paper reports equal may come out either way.
     None when a mean is missing."""
-    if any(v is None for v in (*sim.values(), *paper.values())):
+    s = {k: v for k, v in sim.items() if v is not None}
+    p = {k: v for k, v in paper.items() if v is not None}
+    if len(s) < len(sim) or len(p) < len(paper):
         return None
-    names = list(paper)
+    names = list(p)
     for a in names:
         for b in names:
-            if paper[a] < paper[b] and not sim[a] < sim[b]:
+            if p[a] < p[b] and not s[a] < s[b]:
                 return False
     return True
 
@@ -208,10 +211,10 @@ def format_table(result, table: dict, comparison: dict | None = None, held_out: 
                 row += f"{_fmt(table[task][n][key], unit):>{cw}}{_fmt(pub, unit) if pub else '':>{cw}}"
             if cmp_task:
                 c = cmp_task[key]
-                agree = {True: "yes", False: "NO", None: "-"}[c["ordering"]["agrees"]]
+                verdict = {True: "yes", False: "NO", None: "-"}[c["ordering"]["agrees"]]
                 r = c["sims_over_fixed"]
                 row += (f"  {_order_text(c['ordering']['simulated'], short):<20}"
-                        f"{_order_text(c['ordering']['paper'], short):<20}{agree:<4}"
+                        f"{_order_text(c['ordering']['paper'], short):<20}{verdict:<4}"
                         f"  {_ratio_text(r[small]['simulated']):>6} {_ratio_text(r[small]['paper']):>6}"
                         f"  {_ratio_text(r[large]['simulated']):>6} {_ratio_text(r[large]['paper']):>6}")
             lines.append(row)

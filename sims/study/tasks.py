@@ -26,6 +26,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from sims.messages import Arm
 from sims.study.config import KnotTyingSection, PegTransferSection, StudyConfig, SuturingSection
 
 Vec = tuple[float, float, float]
@@ -61,7 +62,7 @@ class Corridor:
 
 @dataclass(frozen=True)
 class Goal:
-    arm: str
+    arm: Arm
     target: Vec
     tolerance: float
     kind: str  # fine | neutral | coarse
@@ -93,7 +94,7 @@ class Task:
     rcm: dict[str, Vec] = field(default_factory=lambda: dict(RCM))
 
 
-def _g(arm: str, target: Vec, tol: float, kind: str, what: str, **kw: Any) -> Goal:
+def _g(arm: Arm, target: Vec, tol: float, kind: str, what: str, **kw: Any) -> Goal:
     return Goal(arm, (float(target[0]), float(target[1]), float(target[2])), tol, kind, what, **kw)
 
 

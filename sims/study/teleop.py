@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import math
 
-from sims.messages import ARMS
+from sims.messages import ARMS, Arm, Rot9
 
 Vec = tuple[float, float, float]
 
 
-def shaft_rotation(tip: Vec, rcm: Vec) -> tuple[float, ...]:
+def shaft_rotation(tip: Vec, rcm: Vec) -> Rot9:
     """Row-major rotation whose z axis points from the RCM to the tip."""
     zx, zy, zz = tip[0] - rcm[0], tip[1] - rcm[1], tip[2] - rcm[2]
     n = math.sqrt(zx * zx + zy * zy + zz * zz)
@@ -79,9 +79,9 @@ class Teleop:
                 x[i] = u[i] + (e0 + b * dt) * decay
                 v[i] = (v[i] - w * b * dt) * decay
 
-    def tip(self, arm: str) -> Vec:
+    def tip(self, arm: Arm) -> Vec:
         p = self.position[arm]
         return (p[0], p[1], p[2])
 
-    def rotation(self, arm: str) -> tuple[float, ...]:
+    def rotation(self, arm: Arm) -> Rot9:
         return shaft_rotation(self.tip(arm), self.rcm[arm])
