@@ -26,7 +26,7 @@ import hashlib
 import math
 import struct
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, cast
 
 import numpy as np
 from rosbags.serde import SerdeError
@@ -206,7 +206,7 @@ class Cdr:
 def header_stamp_ns(msg: object) -> int:
     """A stamped message's header stamp in ns; dVRK 2.4 publishes invalid data (an arm
     off, faulted or not homed) with a zero stamp: that sample is ``invalid``."""
-    stamp = msg.header.stamp  # type: ignore[attr-defined]
+    stamp = msg.header.stamp  # type: ignore[attr-defined]  # a decoded ROS message: fields by its type
     ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
     if ns == 0:
         raise DecodeError("invalid", "header stamp is zero: the dVRK marks the data invalid")
@@ -220,18 +220,18 @@ def _finite(values: tuple[float, ...], what: str) -> None:
 
 def pose(msg: object) -> tuple[Vec3, Rot9]:
     """Position and row-major rotation matrix of a PoseStamped."""
-    p, q = msg.pose.position, msg.pose.orientation  # type: ignore[attr-defined]
+    p, q = msg.pose.position, msg.pose.orientation  # type: ignore[attr-defined]  # a decoded ROS message: fields by its type
     position = (float(p.x), float(p.y), float(p.z))
     quat = (float(q.x), float(q.y), float(q.z), float(q.w))
     _finite(position + quat, "pose")
     if math.hypot(*quat) < 1e-9:
         raise DecodeError("quaternion", "orientation is a zero quaternion")
     matrix = Rotation.from_quat(quat).as_matrix()  # scalar-last, as ROS; normalises
-    return position, tuple(float(v) for v in matrix.reshape(9))  # type: ignore[return-value]
+    return position, cast(Rot9, tuple(float(v) for v in matrix.reshape(9)))  # 3x3, row-major
 
 
 def linear_velocity(msg: object) -> Vec3:
-    v = msg.twist.linear  # type: ignore[attr-defined]
+    v = msg.twist.linear  # type: ignore[attr-defined]  # a decoded ROS message: fields by its type
     linear = (float(v.x), float(v.y), float(v.z))
     _finite(linear, "twist")
     return linear
@@ -239,7 +239,7 @@ def linear_velocity(msg: object) -> Vec3:
 
 def gripper_angle(msg: object) -> float:
     """The MTM gripper's angle: the first joint of its JointState."""
-    position = msg.position  # type: ignore[attr-defined]
+    position = msg.position  # type: ignore[attr-defined]  # a decoded ROS message: fields by its type
     if len(position) < 1:
         raise DecodeError("schema", "gripper JointState has no position")
     angle = float(position[0])
@@ -248,18 +248,18 @@ def gripper_angle(msg: object) -> float:
 
 
 def clutch_pressed(msg: object) -> bool:
-    buttons = msg.buttons  # type: ignore[attr-defined]
+    buttons = msg.buttons  # type: ignore[attr-defined]  # a decoded ROS message: fields by its type
     if len(buttons) < 1:
         raise DecodeError("schema", "clutch Joy has no buttons")
     return int(buttons[0]) == 1
 
 
 def flag(msg: object) -> bool:
-    return bool(msg.data)  # type: ignore[attr-defined]
+    return bool(msg.data)  # type: ignore[attr-defined]  # a decoded ROS message: fields by its type
 
 
 def value(msg: object) -> float:
-    v = float(msg.data)  # type: ignore[attr-defined]
+    v = float(msg.data)  # type: ignore[attr-defined]  # a decoded ROS message: fields by its type
     _finite((v,), "scale")
     return v
 
@@ -343,9 +343,11 @@ class RmwZenoh:
         subscriber) and a publisher per set_scale output."""
         out = [self.node_token(zid)]
         entity_id = 1
-        for kind, group in (("MS", topics.inputs), ("MP", topics.set_scale + topics.results)):
+        groups: tuple[tuple[Literal["MS", "MP"], tuple[Topic, ...]], ...] = (
+            ("MS", topics.inputs), ("MP", topics.set_scale + topics.results))
+        for kind, group in groups:
             for topic in group:
-                out.append(self.entity_token(zid, entity_id, kind, topic))  # type: ignore[arg-type]
+                out.append(self.entity_token(zid, entity_id, kind, topic))
                 entity_id += 1
         return out
 

@@ -209,7 +209,7 @@ def write_bag(out: Path, frames: Iterable[KinematicsFrame], scales: Iterable[Sca
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     try:
         writer = Writer(out, version=9, storage_plugin=plugin)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:  # noqa: BLE001 - rosbags' writer errors, one line
         raise InputError(f"cannot write {out}: {exc}") from None
     with writer:
         conns: dict[str, Connection] = {}

@@ -52,7 +52,7 @@ class ScaleInput:
                 self._drop("foreign_source")
             return False
         s = self.settings
-        bound = lambda v: min(max(v, s.msf_min), s.msf_max)  # noqa: E731
+        bound = lambda v: min(max(v, s.msf_min), s.msf_max)
         self.msf, self.msf_left, self.msf_right = bound(scale.msf), bound(scale.msf_left), bound(scale.msf_right)
         self.seen_ns = time.time_ns()
         return True

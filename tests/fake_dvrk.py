@@ -84,7 +84,7 @@ def parse_token(key: str) -> Entity:
         raise ValueError(f"token needs >= 9 non-empty parts: {key}")
     if parts[0] != "@ros2_lv" or parts[5] not in ENTITY_KINDS:
         raise ValueError(f"bad admin space or entity kind: {key}")
-    demangle = lambda s: s.replace("%", "/")  # noqa: E731
+    demangle = lambda s: s.replace("%", "/")
     common = dict(key=key, domain=int(parts[1]), zid=parts[2], nid=parts[3], id=parts[4], kind=parts[5],
                   namespace=demangle(parts[7]), node=demangle(parts[8]))
     if parts[5] == "NN":

@@ -301,7 +301,7 @@ class Dvrk:
                 return
             try:
                 value = float(self.ts.deserialize_cdr(sample.payload.to_bytes(), FLOAT64).data)  # type: ignore[attr-defined]
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:  # noqa: BLE001 - whatever the bytes raise, reported to the test
                 self.rejected.append(f"{topic}: {exc}")
                 return
             with self.lock:

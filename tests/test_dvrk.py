@@ -511,7 +511,7 @@ def test_rmw_zenoh_tokens_frames_stale_and_bad_input(bus) -> None:
             assert len(watch.frames) > n + 3 and bridge.poll() is None
             for f in watch.frames[n:]:
                 _check_frame(f)  # the bad pose never made it into a frame
-            counted = lambda: watch.stats is not None and watch.stats.dropped == {"cdr": 2, "type": 1, "quaternion": 1}  # noqa: E731
+            counted = lambda: watch.stats is not None and watch.stats.dropped == {"cdr": 2, "type": 1, "quaternion": 1}
             assert watch.wait_for(counted, 5), watch.stats and watch.stats.dropped
 
             # the robot goes quiet: frames keep coming, marked stale, without velocities
@@ -685,7 +685,7 @@ def test_ros_distro_detected_from_the_robot_and_a_wrong_one_refused(bus, tmp_pat
                           "--namespace", bus.namespace + "x")
         with FakeDvrk(bus.endpoint, distro="humble") as fake:
             # Humble's keys carry no type hash: the bridge takes Humble's definitions and hashes
-            humble = lambda: fake.has_subscriber("/MTML/measured_cp", POSE) and any(  # noqa: E731
+            humble = lambda: fake.has_subscriber("/MTML/measured_cp", POSE) and any(
                 e.hash == HUMBLE_TYPE_HASH for e in fake.entities("MS"))
             assert watch.wait_for(humble, 20), fake.entities("MS")
             for _ in range(10):

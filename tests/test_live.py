@@ -166,7 +166,7 @@ def test_sigterm_closes_within_2s_and_token_goes(bus) -> None:
         watch = Watch(node)
         p = bus.start("run", "msf-arbiter")
         assert watch.wait_for(lambda: "msf-arbiter" in watch.services(), 20)
-        alive = lambda: [r.ok.key_expr for r in node.session.liveliness().get(keys.alive_all(node.ns), timeout=1.0) if r.ok]  # noqa: E731
+        alive = lambda: [r.ok.key_expr for r in node.session.liveliness().get(keys.alive_all(node.ns), timeout=1.0) if r.ok]
         tokens = [str(k) for k in alive()]
         assert any("/alive/msf-arbiter/" in k for k in tokens), tokens
         t0 = time.monotonic()

@@ -89,11 +89,12 @@ class _Velocity:
                 v = self._v
             else:
                 dt = t - self._last_t
-                raw = tuple((p[i] - self._last_pos[i]) / dt for i in range(3))
+                lp, w = self._last_pos, self._v
+                raw = ((p[0] - lp[0]) / dt, (p[1] - lp[1]) / dt, (p[2] - lp[2]) / dt)
                 a = self._alpha
-                v = tuple(a * raw[i] + (1.0 - a) * self._v[i] for i in range(3))  # type: ignore[assignment]
-        self._last_pos, self._last_t, self._v = side.position, t, v  # type: ignore[assignment]
-        return v  # type: ignore[return-value]
+                v = (a * raw[0] + (1.0 - a) * w[0], a * raw[1] + (1.0 - a) * w[1], a * raw[2] + (1.0 - a) * w[2])
+        self._last_pos, self._last_t, self._v = side.position, t, v
+        return v
 
 
 class FeatureExtractor:

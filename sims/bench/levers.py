@@ -26,6 +26,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from sims.bench import _pct, live
@@ -83,7 +84,7 @@ def decode_lever(runs: int = 3) -> dict:
     ways = {"msgpack + pydantic (the codec)": lambda b: decode(b, KinematicsFrame),
             "msgspec, building the pydantic models": models, "msgspec structs alone": structs}
 
-    def timed(fn, cold: bool) -> tuple[float, float]:  # noqa: ANN001
+    def timed(fn: Callable[[bytes], object], cold: bool) -> tuple[float, float]:
         out = []
         for b in frames:
             if cold:
@@ -205,7 +206,7 @@ def local_lever(runs: int = 3) -> dict:
                 "direct call": lambda: got.append(payload),
                 "decode of the features (kept either way)": lambda: decode(payload, Features)}
 
-        def timed(fn, cold: bool) -> tuple[float, float]:  # noqa: ANN001
+        def timed(fn: Callable[[], object], cold: bool) -> tuple[float, float]:
             out = []
             for _ in range(300 if cold else 5000):
                 if cold:

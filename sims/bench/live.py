@@ -195,7 +195,7 @@ def _edges(topology: str, port: int) -> tuple[str, str, list[list[str]]]:
     where it has a service: the frame to each arm's relay, each on to a second, and a
     join that waits for both arms' n-th sample, as the arbiter does.
     """
-    k = lambda name: f"bench{port}/{name}"  # noqa: E731
+    k = lambda name: f"bench{port}/{name}"
     if topology == "chain":
         hops = [k(f"hop{i}") for i in range(HOPS)]
         return hops[0], hops[-1], [[e] for e in relay.chain(hops)]

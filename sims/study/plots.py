@@ -13,6 +13,8 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,11 +23,14 @@ from sims.study.analysis import BEFORE, _generic
 from sims.study.table import METRICS, SIMULATION_NOTE, TASK_TITLES, aggregate, compare, load_paper, paper_rows
 from sims.study.tasks import build_task
 
+if TYPE_CHECKING:
+    from sims.study.runner import StudyResult
+
 PHASE_COLOURS = {"fine": "#2b83ba", "neutral": "#e0e0e0", "coarse": "#d7191c", "clutch": "#fdae61"}
 CONDITION_COLOURS = ("#4575b4", "#d73027", "#1a9850", "#984ea3", "#ff7f00", "#a65628")
 
 
-def _pyplot():  # noqa: ANN202
+def _pyplot() -> ModuleType:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -34,7 +39,7 @@ def _pyplot():  # noqa: ANN202
     return plt
 
 
-def metrics_figure(result, path: Path) -> None:  # noqa: ANN001
+def metrics_figure(result: StudyResult, path: Path) -> None:
     """A row per task, a panel per metric: each condition's simulated mean ± sd (solid)
     beside the paper's (hatched), a dot per participant's mean; the panel's title says
     whether the orderings agree and gives SIMS / fixed, simulated and published. Mean
@@ -99,11 +104,11 @@ def _r(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.2f}"
 
 
-def _role(result, task: str) -> str:  # noqa: ANN001
+def _role(result: StudyResult, task: str) -> str:
     return " (calibration)" if task == result.config.calibration.task else " (held out)"
 
 
-def trajectory_figure(result, task_name: str, path: Path) -> None:  # noqa: ANN001
+def trajectory_figure(result: StudyResult, task_name: str, path: Path) -> None:
     plt = _pyplot()
     task = build_task(task_name, result.config)
     conds = [c for c in result.conditions if (task_name, c.name) in result.examples]
@@ -161,7 +166,7 @@ def trajectory_figure(result, task_name: str, path: Path) -> None:  # noqa: ANN0
     plt.close(fig)
 
 
-def collisions_figure(result, path: Path) -> None:  # noqa: ANN001
+def collisions_figure(result: StudyResult, path: Path) -> None:
     """A row per task: the applied MSF in the 2 s before each collision, aligned on it
     (thin: each event, up to 60; thick: the mean), per condition; the share of the
     colliding arm's labels that were coarse over the same 2 s (conditions whose MSF
@@ -224,7 +229,7 @@ def collisions_figure(result, path: Path) -> None:  # noqa: ANN001
     plt.close(fig)
 
 
-def write(result, out: Path) -> list[Path]:  # noqa: ANN001
+def write(result: StudyResult, out: Path) -> list[Path]:
     paths = [out / "metrics.png", out / "collisions.png"] + [out / f"trajectories_{t}.png"
                                                            for t in result.config.study.tasks]
     try:

@@ -12,12 +12,15 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from sims.errors import InputError
 from sims.study.analysis import summarise
+
+if TYPE_CHECKING:
+    from sims.study.runner import Condition, StudyResult
 
 METRICS: tuple[tuple[str, str, str], ...] = (
     ("collisions", "collisions", "count"),
@@ -51,7 +54,7 @@ def load_paper(path: Path = PAPER_FILE) -> dict[str, Any]:
         raise InputError(f"cannot read the paper's table {path}: {exc}") from None
 
 
-def paper_row(condition, small: float, large: float) -> str | None:  # noqa: ANN001
+def paper_row(condition: Condition, small: float, large: float) -> str | None:
     """Which of Table I's conditions a study condition is: the two fixed MSFs and SIMS
     with the paper's estimator; None for any other (no published row)."""
     fixed = condition.fixed_msf
@@ -132,7 +135,7 @@ def _stat(values: list[float]) -> dict[str, float | int | None]:
     return {"mean": float(a.mean()), "sd": float(a.std()), "n": len(a)}
 
 
-def aggregate(result) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:  # noqa: ANN001
+def aggregate(result: StudyResult) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
     """{task: {condition: {metric: {mean, sd, n}}}} over all trials, as the paper's Table I
     ("mean ± standard deviation over all trials"; its sds are the population's: 0.42 ±
     0.49 and 0.25 ± 0.43 are 17 and 10 single collisions in 40 trials)."""
@@ -148,7 +151,7 @@ def aggregate(result) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:  # noq
     return out
 
 
-def paper_rows(result) -> dict[str, str]:  # noqa: ANN001
+def paper_rows(result: StudyResult) -> dict[str, str]:
     """Study condition -> Table I condition, for the conditions that have one."""
     s = result.config.study
     rows = {c.name: paper_row(c, s.fixed_small_msf, s.fixed_large_msf) for c in result.conditions}
@@ -176,7 +179,7 @@ def _ratio_text(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.2f}"
 
 
-def format_table(result, table: dict, comparison: dict | None = None, held_out: dict | None = None) -> str:  # noqa: ANN001
+def format_table(result: StudyResult, table: dict, comparison: dict | None = None, held_out: dict | None = None) -> str:
     """The simulation beside the paper: per task, a row per metric with each condition's
     simulated and published mean ± sd, both orderings (lowest first) and whether they
     agree, and SIMS / fixed, simulated and published."""
@@ -242,7 +245,7 @@ def format_table(result, table: dict, comparison: dict | None = None, held_out: 
     return "\n".join(lines) + "\n"
 
 
-def to_json(result, table: dict, comparison: dict, paper: dict, held_out: dict) -> dict[str, Any]:  # noqa: ANN001
+def to_json(result: StudyResult, table: dict, comparison: dict, paper: dict, held_out: dict) -> dict[str, Any]:
 
     return {
         "simulation": True,
@@ -272,14 +275,14 @@ def to_json(result, table: dict, comparison: dict, paper: dict, held_out: dict) 
     }
 
 
-def roles(result) -> dict[str, str]:  # noqa: ANN001
+def roles(result: StudyResult) -> dict[str, str]:
     """Each task's role in the calibration: the task the operator model was fitted on,
     the others held out (study.toml's [calibration])."""
     fitted = result.config.calibration.task
     return {t: "calibration task" if t == fitted else "held out" for t in result.config.study.tasks}
 
 
-def write(result, out: Path) -> dict[str, Path]:  # noqa: ANN001
+def write(result: StudyResult, out: Path) -> dict[str, Path]:
     table = aggregate(result)
     paper = load_paper()
     comparison = compare(table, paper, paper_rows(result))
