@@ -54,13 +54,13 @@ class Bus:
             stdout=open(log, "wb"), stderr=subprocess.STDOUT,  # noqa: SIM115 - the child's; Popen keeps a copy
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
-        p.log = log  # type: ignore[attr-defined]
+        p.log = log  # type: ignore[attr-defined]  # its log file, kept on the process
         self.procs.append(p)
         return p
 
     @staticmethod
     def output(p: subprocess.Popen) -> str:
-        return Path(p.log).read_text(errors="replace")  # type: ignore[attr-defined]
+        return Path(p.log).read_text(errors="replace")  # type: ignore[attr-defined]  # set by start
 
     def stop_all(self) -> None:
         for p in self.procs:

@@ -251,7 +251,7 @@ class FakeDvrk:
     def _on_set_scale(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
         try:
-            value = float(self.ts.deserialize_cdr(raw, FLOAT64).data)  # type: ignore[attr-defined]
+            value = float(self.ts.deserialize_cdr(raw, FLOAT64).data)  # type: ignore[attr-defined]  # a decoded ROS message
         except Exception as exc:  # the test asserts this list stays empty  # noqa: BLE001
             self.bad_set_scale.append(f"{type(exc).__name__}: {exc}")
             return

@@ -300,7 +300,7 @@ class Dvrk:
                 self.rejected.append(f"{topic}: no rmw_zenoh attachment")  # rmw_zenoh drops it
                 return
             try:
-                value = float(self.ts.deserialize_cdr(sample.payload.to_bytes(), FLOAT64).data)  # type: ignore[attr-defined]
+                value = float(self.ts.deserialize_cdr(sample.payload.to_bytes(), FLOAT64).data)  # type: ignore[attr-defined]  # a decoded ROS message
             except Exception as exc:  # noqa: BLE001 - whatever the bytes raise, reported to the test
                 self.rejected.append(f"{topic}: {exc}")
                 return

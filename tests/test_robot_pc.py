@@ -61,7 +61,7 @@ class Host:
                              stderr=subprocess.STDOUT if log is not None else subprocess.PIPE,
                              stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
                              env={**os.environ, "PYTHONUNBUFFERED": "1"}, text=log is None)
-        p.log = log  # type: ignore[attr-defined]
+        p.log = log  # type: ignore[attr-defined]  # its log file, kept on the process
         self.procs.append(p)
         return p
 
