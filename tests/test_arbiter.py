@@ -675,11 +675,11 @@ def test_without_the_join_an_arm_arriving_after_the_others_next_seq_changes_the_
     """The mechanism of the flaky live-vs-offline mismatch at seq 0: with no wait for an
     arm not heard yet, right's 0 and 1 go out alone. Before the fix, left's 0 then made
     seq 0 go out again, after seq 1 and from seq 1's output (dt 0: it could not move), so
-    seq 0 differed from offline's (0.2 against 0.2083 here). Now it is dropped as late
+    seq 0 differed from offline's (0.2 against 0.2083 here). Now it is refused as late
     (no seq goes out after a later one), but seq 0 still lacks left: hence the join."""
     a = arb()
     outs = _deliver(a, RACY)
-    assert [o.seq for o in outs][:3] == [0, 1, 1] and a.late == 1  # left's 0: no output
+    assert [o.seq for o in outs][:3] == [0, 1, 1] and a.reason == "late" and a.rejected == 1  # left's 0
     assert _final(outs)[0] != _final(_deliver(arb(), IN_STEP))[0]
 
 
@@ -715,7 +715,7 @@ def test_property_any_interleaving_of_the_two_arms_gives_the_in_step_trace(picks
     seqs = [o.seq for o in outs]
     assert seqs == sorted(seqs) and seqs[0] == max(first_left, first_right)
     assert _final(outs) == _final(expected)  # exactly: the same operations on the same values
-    assert a.late == 0 and a.rejected == 0
+    assert a.rejected == 0
 
 
 def test_an_arm_never_heard_is_waited_for_at_most_the_stale_timeout_then_the_msf_fails_safe():
@@ -770,23 +770,28 @@ def test_back_from_the_fail_safe_both_arms_join_again():
     assert late[0].msf < 0.2 + 0.1  # from the fail-safe's MSF, rate-limited
 
 
-def test_an_intent_below_the_last_seq_emitted_moves_its_arm_but_its_output_is_dropped_as_late():
-    """Right joins after the join timed out, its first intent a seq left has already
-    emitted past: nothing goes out for it (no seq after a later one), counted ``late``;
-    right is fresh from then on, and left waits for it as usual."""
+def test_an_intent_below_the_last_seq_emitted_is_refused_as_late_and_no_arm_waits_for_it():
+    """Right comes after the join timed out, its first intents for seqs left has already
+    emitted past: refused (``late``: no seq goes out after a later one), and they do not
+    make right fresh, so left goes on alone (an arm behind cannot hold the output); right
+    joins with the first intent that is not behind."""
     a = join(msf_init=0.3)
     for k in range(21):
         a.update("left", k, k * PERIOD, NEUTRAL, 1.0, k * PERIOD)
     now = 20 * PERIOD + MS
     assert a.update("right", 18, 18 * PERIOD, COARSE, 1.0, now) is None
-    assert a.late_drop and a.late == 1 and not a.refused and a.rejected == 0
-    assert a.arms["right"].msf == pytest.approx(0.3 + 0.5 / 60)  # its ramp moved
-    assert a.update("left", 21, 21 * PERIOD, NEUTRAL, 1.0, now) is None  # waits for right (fresh, at 18)
-    assert a.update("right", 19, 19 * PERIOD, COARSE, 1.0, now) is None and a.late == 2
-    o = a.update("right", 20, 20 * PERIOD, COARSE, 1.0, now)  # the last seq out: again, from its base
-    assert o is not None and o.seq == 20 and not a.late_drop and o.msf > 0.3
-    o = a.update("right", 21, 21 * PERIOD, COARSE, 1.0, now)
-    assert o is not None and o.seq == 21 and a.late == 2
+    assert a.refused and a.reason == "late" and a.rejected == 1
+    assert a.arms["right"].msf == 0.3 and a.arms["right"].seen_ns is None  # untouched, not fresh
+    for k in range(21, 30):  # right 3 frames behind (a backlog): left's outputs go on
+        o = a.update("left", k, k * PERIOD, NEUTRAL, 1.0, k * PERIOD)
+        assert o is not None and o.seq == k
+        assert a.update("right", k - 3, (k - 3) * PERIOD, COARSE, 1.0, k * PERIOD + MS) is None and a.reason == "late"
+    assert a.rejected == 10
+    o = a.update("right", 29, 29 * PERIOD, COARSE, 1.0, 29 * PERIOD + MS)  # the last seq out: joins, again from its base
+    assert o is not None and o.seq == 29 and not a.refused and o.msf_right == pytest.approx(0.3 + 0.5 / 60)
+    assert a.update("left", 30, 30 * PERIOD, NEUTRAL, 1.0, 30 * PERIOD) is None  # now it waits for right
+    o = a.update("right", 30, 30 * PERIOD, COARSE, 1.0, 30 * PERIOD + MS)
+    assert o is not None and o.seq == 30 and a.rejected == 10
 
 
 def test_a_source_restarting_its_count_is_not_a_late_drop():
@@ -796,5 +801,5 @@ def test_a_source_restarting_its_count_is_not_a_late_drop():
             _coarse(a, 5000 + k, 10 * k, arm=arm)
     o1 = _coarse(a, 0, 50, arm="right")  # the count restarted (both arms fresh)
     o2 = _coarse(a, 0, 50, arm="left")
-    assert o1 is not None and o2 is not None and o2.seq == 0 and a.late == 0
+    assert o1 is not None and o2 is not None and o2.seq == 0 and a.rejected == 0
     assert _coarse(a, 1, 66, arm="left") is None and _coarse(a, 1, 66, arm="right").seq == 1

@@ -284,7 +284,7 @@ def test_arbiter_gives_the_in_step_scales_whatever_order_the_arms_intents_arrive
     assert dropped == {}
 
 
-def test_arbiter_drops_and_counts_the_output_of_an_intent_below_the_last_seq_out() -> None:
+def test_arbiter_drops_and_counts_an_intent_below_the_last_seq_out() -> None:
     w = Wired(ArbiterService(settings()))
     t0, period = time.time_ns(), 16_666_667
     for seq in range(21):  # the right arm silent: the start-up join times out (0.25 s), left alone

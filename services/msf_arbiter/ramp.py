@@ -28,8 +28,9 @@ intent (an arm still unheard then is stale, and the others vote without it). Wit
 this join, an arm's seq t arriving after the other's t+1 would have t+1 computed
 without it, and t emitted after t+1 from t+1's base: live would differ from offline.
 No output is emitted for a seq below the last one emitted (unless a source restarted
-its count): such an intent still moves its arm's ramp, but its output is dropped and
-counted (``late``; ``late_drop`` says whether the last update was one).
+its count): such an intent is refused (``late``), like a duplicate. It does not make its
+arm fresh either, so no arm waits for one that is behind (an arm back from stale with a
+backlog joins once its intents reach the seqs going out, meanwhile the others vote).
 
 Beside it: :func:`to_scale` (an output as the Scale message) and
 :class:`EstimatorChoice` (which estimator drives the MSF, and the request that switches it).
@@ -125,6 +126,7 @@ class Output:
 
 
 INVALID = "invalid"  # unknown arm or label, non-finite confidence
+LATE = "late"  # a seq below the last one emitted
 
 
 @dataclass
@@ -148,8 +150,6 @@ class MsfArbiter:
         self.refused = False  # whether the last update's intent was refused (reason says why)
         self._last_seq = -1  # the last seq emitted (this episode, this count)
         self._joining_ns: int | None = None  # the episode's first intent, until its first output
-        self.late = 0  # intents whose output was dropped: below the last seq emitted
-        self.late_drop = False  # whether the last update's output was one
         self.sources = SourceGate(p.stale_timeout_s)
 
     @property
@@ -173,9 +173,9 @@ class MsfArbiter:
                source: str = "") -> Output | None:
         """Apply one intent; return the new output once every fresh arm has reached ``seq``
         (at start-up: once every arm has, or the join timed out), unless ``seq`` is below
-        the last one emitted (``late_drop``)."""
+        the last one emitted (refused: ``late``)."""
         p = self.params
-        self.refused = self.late_drop = False
+        self.refused = False
         state = self.arms.get(arm)
         if state is None or label not in (FINE, NEUTRAL, COARSE) or not math.isfinite(confidence):
             self._reject(INVALID)
@@ -206,6 +206,11 @@ class MsfArbiter:
             self._base = (-1, self._out_stamp_ns, self.msf)
             self._last_seq = -1
             self._joining_ns = now_ns if self._join_ns > 0 else None
+        elif seq < self._last_seq:
+            # a later seq is out already: no output goes back, and the arm is not made
+            # fresh by it (so none waits for an arm that is behind)
+            self._reject(LATE)
+            return None
         if not fresh:
             # an arm coming back after going stale (or after its source restarted its
             # count) starts afresh: its seqs anew, and from what was applied before this
@@ -239,10 +244,6 @@ class MsfArbiter:
                 if other is not state and (other.seen_ns is None or now_ns - other.seen_ns > stale_ns
                                            or other.msf_at(seq) is None):
                     return None
-        if seq < self._last_seq:
-            self.late += 1  # its seq's output is out already, or was passed by a later one
-            self.late_drop = True
-            return None
         return self._emit(seq, stamp_ns, now_ns)
 
     def _emit(self, seq: int, stamp_ns: int, now_ns: int) -> Output:

@@ -9,9 +9,8 @@ JSON request ``{"estimator": NAME}``; an unknown name is answered with an error)
 
 An intent whose payload names the other arm is dropped (``wrong_arm``); what the seq
 and source rule refuses is dropped under its reason (``second_source``, ``seq_jump``,
-``out_of_order``); a second source is also logged, once, in one line. An intent for a
-seq below the last one emitted moves its arm's ramp, but its output is dropped
-(``late``: the arbiter never emits a seq after a later one).
+``out_of_order``, and ``late``: a seq below the last one emitted, as the arbiter never
+emits a seq after a later one); a second source is also logged, once, in one line.
 """
 
 from __future__ import annotations
@@ -72,8 +71,6 @@ class ArbiterService(Service):
             self.dropped[self.arbiter.reason or "rejected"] += 1
             if self.arbiter.reason == SECOND_SOURCE:
                 announce_second_source(log, self.name, self.ns, self.arbiter.sources, h.source)
-        elif out is None and self.arbiter.late_drop:
-            self.dropped["late"] += 1
         self.publish(out)
 
     def failsafe(self, now_ns: int | None = None) -> float:
