@@ -28,27 +28,25 @@ import queue
 import re
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import zenoh
 from pydantic import BaseModel
 
 from sims import keys
-from sims.bus import Bus, Publisher, Query, Reply, ZenohBus
+from sims.bus import Bus, LocalFirstBus, Publisher, Query, Reply, ZenohBus
 from sims.codec import decode, encode
 from sims.config import DEFAULT_ENDPOINT, DEFAULT_SECURE_ENDPOINT, Settings
 from sims.errors import ConfigError, DecodeError
 from sims.messages import Header, Stats
 from sims.secure import apply_tls, refuse_composition
-
-if TYPE_CHECKING:
-    import subprocess
 
 log = logging.getLogger("sims")
 
@@ -217,8 +215,6 @@ class Composition:
         zenoh.try_init_log_from_env()
         self.session = zenoh.open(zenoh_config(self.settings))
         if os.environ.get("SIMS_LOCAL_FIRST") == "1":  # a lever under measurement (sims/bus.py)
-            from sims.bus import LocalFirstBus
-
             self.bus = LocalFirstBus(self.session, owned=False)
         else:
             self.bus = ZenohBus(self.session, owned=False)
@@ -554,8 +550,6 @@ def background_priority() -> None:
 def stop_processes(procs: Iterable[subprocess.Popen[Any] | None], grace_s: float = 5.0) -> None:
     """SIGTERM to every process still running, then SIGKILL to any that has not exited
     within ``grace_s`` (the processes share one grace period)."""
-    import subprocess
-
     started = [p for p in procs if p is not None]
     for p in started:
         if p.poll() is None:
