@@ -41,7 +41,7 @@ import zenoh
 from pydantic import BaseModel
 
 from sims import keys
-from sims.bus import Bus, LocalFirstBus, Publisher, Query, Reply, ZenohBus
+from sims.bus import Bus, Publisher, Query, Reply, ZenohBus
 from sims.codec import decode, encode
 from sims.config import DEFAULT_ENDPOINT, DEFAULT_SECURE_ENDPOINT, Settings
 from sims.errors import ConfigError, DecodeError
@@ -214,10 +214,7 @@ class Composition:
         refuse_composition(self.settings.zenoh.secure)
         zenoh.try_init_log_from_env()
         self.session = zenoh.open(zenoh_config(self.settings))
-        if os.environ.get("SIMS_LOCAL_FIRST") == "1":  # a lever under measurement (sims/bus.py)
-            self.bus = LocalFirstBus(self.session, owned=False)
-        else:
-            self.bus = ZenohBus(self.session, owned=False)
+        self.bus = ZenohBus(self.session, owned=False)
         return self
 
     def __exit__(self, *exc: object) -> None:

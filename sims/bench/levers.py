@@ -13,8 +13,10 @@ one run (interleaved): ``python -m sims.bench.levers decode|hops|switch|fuse|loc
   the pipeline itself at 100 Hz and 1 kHz, in processes and in one process.
 - ``fuse``: one hop fewer per arm: the pipeline as processes, separate against
   fused (``sims up --fuse-arms``), at 100 Hz and 1 kHz.
-- ``local``: in one process, a hop through Zenoh (same session) against a direct call,
-  alone and for the pipeline (``sims up --in-process``) at 100 Hz and 1 kHz.
+- ``local``: in one process, a hop through Zenoh (same session) against a direct call.
+  (The pipeline with its in-process hops delivered directly, every key still put on
+  Zenoh, was measured with such a bus, sims.bus.LocalFirstBus as of commit 88bd3e6,
+  against Zenoh's own local delivery: no gain, so removed; README, Performance.)
 """
 
 from __future__ import annotations
@@ -226,19 +228,6 @@ def local_lever(runs: int = 3) -> dict:
                 result[f"{'cold (every 10 ms)' if cold else 'hot'}, {name}"] = {
                     "p50_us": round(statistics.median(x[0] for x in v), 2),
                     "p99_us": round(statistics.median(x[1] for x in v), 2)}
-    # the pipeline in one process, its in-process hops through Zenoh against delivered
-    # directly (sims.bus.LocalFirstBus, every key still put on Zenoh), interleaved
-    for rate, seconds in ((100.0, 5.0), (1000.0, 4.0)):
-        pipes: dict[str, list] = {"through zenoh": [], "direct": []}
-        for k in range(runs):
-            for name in (("through zenoh", "direct") if k % 2 == 0 else ("direct", "through zenoh")):
-                os.environ["SIMS_LOCAL_FIRST"] = "1" if name == "direct" else "0"
-                r = live.pipeline("in_process", rate, seconds, free_port())
-                pipes[name].append((_pct(r.latency_us, 0.5), _pct(r.latency_us, 0.99), r.sent - r.received,
-                                    sum(c["cpu_pct"] for c in r.cpu)))
-        for name, v in pipes.items():
-            result[f"in_process {rate:g} Hz, in-process hops {name}"] = _summary(v)
-    os.environ.pop("SIMS_LOCAL_FIRST", None)
     return result
 
 
