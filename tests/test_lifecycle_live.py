@@ -73,6 +73,32 @@ def test_trainer_refits_and_estimator_swaps_without_a_gap(bus, tmp_path) -> None
         assert after and all(ver >= expected for ver in after), (expected, after[:5], current_right)
 
 
+def test_a_fused_arms_estimator_swaps_the_trainers_refit_without_a_gap(bus, tmp_path) -> None:
+    """``sims run arm`` (sims up --fuse-arms): the estimator composed with its extractor
+    takes the trainer's models as a separate one does."""
+    profiles = ("--set", f"profiles_dir={tmp_path}", "--set", "user=bob")
+    with Node(bus.settings(), "test", "watch") as node:
+        watch = Watch(node)
+        intents: list[Intent] = []
+        models: list[ModelUpdate] = []
+        node.subscribe(keys.intent(node.ns, "left", "fcm"), Intent, intents.append)
+        node.subscribe(keys.model(node.ns, "left"), ModelUpdate, models.append)
+        save_profile(tmp_path / "bob", "both", load_model().model_copy(update={"version": 1}))
+        bus.start("run", "trainer", *FAST_TRAINER, *profiles)
+        bus.start("run", "arm", "--arm", "left", "--impl", "fcm", *profiles)
+        bus.start("run", "feature-extractor", "--arm", "right")
+        assert watch.wait_for(lambda: {"trainer", "feature-extractor", "intent-estimator"} <= watch.services(), 30)
+        bus.start("run", "bridge", "--source", "sim", "--seed", "4")
+        assert watch.wait_for(lambda: len(models) >= 1, 40), "the trainer published a model"
+        v = models[0].model.version
+        assert watch.wait_for(lambda: intents and intents[-1].model_version >= v, 5)
+        seqs, versions = [i.header.seq for i in intents], [i.model_version for i in intents]
+        assert 1 in versions and v in versions and versions == sorted(versions)
+        k = versions.index(v)
+        window = seqs[max(0, k - 60): k + 60]
+        assert window == list(range(window[0], window[0] + len(window))), "no gap in the intent stream"
+
+
 def test_arbiter_follows_the_estimator_named_by_ctl(bus) -> None:
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
