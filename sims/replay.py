@@ -81,8 +81,8 @@ class KeySelector:
 
 def wait_for_subscriber(node: Node, pub: Publisher, timeout_s: float = MATCH_TIMEOUT_S) -> bool:
     end = time.time_ns() + timeout_s * 1e9
-    # a zenoh.Publisher's matching_status (its stub says bool; it is a MatchingStatus with
-    # .matching), or a local-first publisher's, which answers the same (sims.bus)
+    # a Zenoh bus's publisher is zenoh's: its matching_status (the stub says bool; it is a
+    # MatchingStatus with .matching); the in-memory bus (tests of services) has none
     while not pub.matching_status.matching and time.time_ns() < end and not node.stop.is_set():  # type: ignore[attr-defined]
         node.serve_until(time.time_ns() + 20_000_000)
     return pub.matching_status.matching  # type: ignore[attr-defined]
