@@ -121,7 +121,9 @@ def test_hostile_seqs_and_the_wrong_arm_are_refused_and_counted(bus) -> None:
         # fine at full confidence (-0.5/s) for 1 s from 0.4: msf_min, and it never went up
         assert watch.msf[59] == pytest.approx(0.2)
         seqs = sorted(watch.msf)
-        assert seqs[-1] == 59 and len(seqs) >= 55  # the stream was never disabled
+        # the stream was never disabled: out from when the start-up join gave up waiting
+        # for the right arm (which never comes: stale_timeout_s, 0.25 s, about 15 frames)
+        assert seqs[-1] == 59 and len(seqs) >= 40
         # never up: neither the spoof nor the right arm's (wrong-key) coarse intent voted
         values = [watch.msf[s] for s in seqs]
         assert values == sorted(values, reverse=True)
