@@ -5,9 +5,11 @@ bytes, stamped as they are sent) and the same warm-up.
 
 - ``cyclonedds``: Eclipse Cyclone DDS's Python binding, the DDS under ROS 2 (the stand-in
   for an rclpy pipeline): reliable QoS, keep-all history, loopback only (no multicast,
-  the peer named), a domain of its own per run. As processes, each relay a listener
-  that takes a sample and writes it on, on Cyclone's own thread; in one process, the
-  three relays each on a participant and a thread of its own.
+  the peer named), a domain of its own per run. Each relay takes a sample and writes
+  it on from a thread of its own woken by a waitset, on a participant of its own (as
+  processes, or the three in one process); the source is a process of its own and the
+  sink a listener in the bench's process (see :func:`cyclone` and :func:`cyclone_relays`
+  for why not otherwise).
 - ``dora``: a dora-rs dataflow of Python nodes (``dora run``, no coordinator), source,
   3 relays, sink; every input with a queue of 1,000 (dora's default of 10 drops the
   oldest silently). dora's nodes are processes; there is no one-process variant.
@@ -100,40 +102,35 @@ def _cyclone():  # noqa: ANN202 - the binding, imported only when a Cyclone peer
 
 def cyclone_relays(domain: int, hops: list[str], stop: threading.Event) -> list:
     """A relay for each consecutive pair of ``hops`` (topic names): take every sample and
-    write it on. One relay: from Cyclone's listener, on Cyclone's thread (as Zenoh's
-    callbacks). Several in one process: each on a participant and a thread of its own
-    (on one participant, from listeners or threads, the chain stalled at 1 kHz until the
-    source's writer timed out)."""
-    DomainParticipant, Topic, DataReader, DataWriter, Listener, Blob, qos = _cyclone()
+    write it on, each relay on a participant and a thread of its own that waits on a
+    waitset (as an rclpy executor takes on a thread of its own, never on DDS's).
+
+    Not from a listener on Cyclone's receive thread: the binding's ``write`` holds the
+    interpreter lock while a reliable writer is throttled waiting for acks, and from the
+    receive thread it also holds the one thread that would process them. As processes
+    at 1 kHz on the loaded machine that stalled a chain (984 of 4,000 frames arrived,
+    the relays idle); from a thread the receive thread never waits for Python."""
+    DomainParticipant, Topic, DataReader, DataWriter, _, Blob, qos = _cyclone()
+    from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
     from cyclonedds.util import duration
 
-    dp = DomainParticipant(domain)
-    keep: list = [dp]
-    pairs = list(itertools.pairwise(hops))
-    for a, b in pairs:
-        if len(pairs) > 1:
-            dp = DomainParticipant(domain)
-            keep.append(dp)
+    keep: list = []
+    for a, b in itertools.pairwise(hops):
+        dp = DomainParticipant(domain)
         writer = DataWriter(dp, Topic(dp, b, Blob, qos=qos), qos=qos)
-
-        def on_data(reader, writer=writer) -> None:  # noqa: ANN001 - Cyclone's, its binding imported only for a Cyclone peer
-            for s in reader.take(N=64):
-                if isinstance(s, Blob):  # not an instance's end (a writer gone)
-                    writer.write(s)
-
-        if len(pairs) == 1:
-            keep += [writer, DataReader(dp, Topic(dp, a, Blob, qos=qos), qos=qos,
-                                        listener=Listener(on_data_available=on_data))]
-            continue
         reader = DataReader(dp, Topic(dp, a, Blob, qos=qos), qos=qos)
+        ready = ReadCondition(reader, SampleState.NotRead | ViewState.Any | InstanceState.Any)
+        waitset = WaitSet(dp)
+        waitset.attach(ready)
 
-        def pump(reader=reader, writer=writer) -> None:  # noqa: ANN001 - Cyclone's, as on_data
+        def pump(reader=reader, writer=writer, waitset=waitset) -> None:  # noqa: ANN001 - Cyclone's, imported only for a Cyclone peer
             while not stop.is_set():
-                for s in reader.take_iter(timeout=duration(milliseconds=200)):
-                    if isinstance(s, Blob):
+                waitset.wait(duration(milliseconds=200))  # the lock released while it waits
+                for s in reader.take(N=64):
+                    if isinstance(s, Blob):  # not an instance's end (a writer gone)
                         writer.write(s)
 
-        keep += [writer, reader, threading.Thread(target=pump, daemon=True)]
+        keep += [dp, writer, reader, ready, waitset, threading.Thread(target=pump, daemon=True)]
         keep[-1].start()
     return keep
 
