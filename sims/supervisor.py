@@ -55,6 +55,7 @@ RESTART_BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
 QUICK_EXIT_S = 10.0  # a child that stops sooner than this after its start has not really run
 GIVE_UP_AFTER = 3  # identical quick failures in a row: a permanent error, not a crash
 PROBE_S = 1.0  # how long to look for another pipeline's arbiter before starting one
+READY_TIMEOUT_S = 30.0  # how long a replay waits for the path to the MSF before playing anyway
 CLIENT_PROBE_S = 3.0  # how long the probe of a client waits for its router
 PARENT_ENV = "SIMS_SUPERVISOR_PID"  # set in a child's environment: the pid it dies with
 PR_SET_PDEATHSIG = 1
@@ -165,6 +166,47 @@ def check_namespace_free(settings: Settings, wait_s: float = PROBE_S) -> None:
                             "alive): stop it, or start this one with --namespace NAME")
 
 
+def path_tokens(settings: Settings) -> list[str]:
+    """The liveliness tokens (service/instance prefix) of the services between the
+    kinematics and the MSF: every arm's extractor and driving estimator, the arbiter."""
+    arms = settings.arms
+    return ([f"feature-extractor/{a}-" for a in arms]
+            + [f"intent-estimator/{a}-{settings.arbiter_estimator}-" for a in arms] + ["msf-arbiter/"])
+
+
+def wait_for_path(settings: Settings, timeout_s: float = READY_TIMEOUT_S) -> list[str]:
+    """Wait until every service on the path to the MSF is alive (a service declares its
+    token, then wires its subscriptions at once); the tokens still missing at the end."""
+    wanted = path_tokens(settings)
+    seen: set[str] = set()
+    changed = threading.Event()
+    prefix = keys.alive(settings.namespace, "", "")[:-2]  # sims/{ns}/alive
+
+    def on_token(sample: zenoh.Sample) -> None:  # Zenoh's thread: note it, no more
+        key = str(sample.key_expr)[len(prefix) + 1:]
+        if sample.kind == zenoh.SampleKind.PUT:
+            seen.add(key)
+        else:
+            seen.discard(key)
+        changed.set()
+
+    def missing() -> list[str]:
+        return [w.rstrip("/-") for w in wanted if not any(k.startswith(w) for k in set(seen))]
+
+    end = time.monotonic() + timeout_s
+    try:
+        session = zenoh.open(zenoh_config(settings))
+    except zenoh.ZError:
+        return missing()
+    with session:
+        sub = session.liveliness().declare_subscriber(keys.alive_all(settings.namespace), on_token, history=True)
+        while missing() and time.monotonic() < end:
+            changed.wait(0.1)
+            changed.clear()
+        sub.undeclare()
+    return missing()
+
+
 def _how(rc: int) -> str:
     if rc < 0:
         try:
@@ -232,8 +274,17 @@ class Supervisor:
             check_endpoints(self.settings)
             check_namespace_free(self.settings)
         # the arbiter and estimators first: the bridge's first frames then find them
+        replay = [c for c in self.children if c.once]
         for child in reversed(self.children):
-            self._start(child)
+            if child not in replay:
+                self._start(child)
+        if replay:  # a recording has a beginning: play it once the path to the MSF listens
+            missing = wait_for_path(self.settings)
+            if missing:
+                print(f"sims up: {', '.join(missing)} not alive after {READY_TIMEOUT_S:.0f} s; replaying anyway",
+                      file=sys.stderr)
+            for child in replay:
+                self._start(child)
 
     def poll(self) -> None:
         """Restart children that stopped (with backoff); give up on a permanent error."""

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from sims.runtime import Node
+from sims.runtime import Node, instance_name
+from sims.supervisor import path_tokens, wait_for_path
 from tests.conftest import free_port, run_cli, wait_until
 from tests.test_live import Watch, _children
 
@@ -190,3 +191,29 @@ def test_ctl_refuses_an_estimator_that_is_not_running_and_top_shows_the_driving_
         r = run_cli("top", "--once", "--duration", "2.5", *bus.args, timeout=60)
         assert r.returncode == 0, r.stderr
         assert "MSF driven by estimator speed" in r.stdout, r.stdout[-600:]
+
+
+def test_a_replay_waits_for_the_path_to_the_msf_then_plays(bus) -> None:
+    """`sims up --source replay` starts the bridge once every service between the
+    kinematics and the MSF is alive (a recording has a beginning: an arm started late
+    would miss it); what is still missing after the wait is named."""
+    settings = bus.settings()
+    assert path_tokens(settings) == ["feature-extractor/left-", "feature-extractor/right-",
+                                     "intent-estimator/left-fcm-", "intent-estimator/right-fcm-", "msf-arbiter/"]
+    assert wait_for_path(settings, 0.5) == ["feature-extractor/left", "feature-extractor/right",
+                                            "intent-estimator/left-fcm", "intent-estimator/right-fcm", "msf-arbiter"]
+    nodes = [Node(settings, "feature-extractor", instance_name(a)) for a in ("left", "right")]
+    nodes += [Node(settings, "intent-estimator", instance_name(f"{a}-speed")) for a in ("left", "right")]
+    nodes += [Node(settings, "msf-arbiter", instance_name())]
+    for n in nodes:
+        n.__enter__()
+    try:  # the speed estimators are not the arbiter's: the fcm ones are still missing
+        assert wait_for_path(settings, 1.0) == ["intent-estimator/left-fcm", "intent-estimator/right-fcm"]
+        more = [Node(settings, "intent-estimator", instance_name(f"{a}-fcm")) for a in ("left", "right")]
+        for n in more:
+            n.__enter__()
+        nodes += more
+        assert wait_for_path(settings, 5.0) == []
+    finally:
+        for n in reversed(nodes):
+            n.__exit__(None, None, None)
