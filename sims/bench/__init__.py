@@ -149,13 +149,22 @@ def run(out: Path, runs: int = 3, rates: tuple[float, ...] = RATES, trainer: boo
             text = f"{name}{', ' + detail if detail else ''}"
             bar.update(task, description=text)
             if not console.is_terminal:  # no live bar in a log: a line per step, with what is left
-                t = bar.tasks[0]
-                total, done = t.total, t.completed
-                left = (total - done) * (time.monotonic() - t0) / done if done and total is not None else None
-                console.print(f"{text} ..." + (f" (about {left / 60:.0f} min left)" if left else ""))
+                console.print(f"{text} ..." + (f" (about {left / 60:.0f} min left)" if (left := left_s()) else ""))
+
+        last_done = [t0]  # when the last part ended (and the current one began)
+
+        def left_s() -> float | None:
+            """The estimate of what is not done yet, less what of the current part has
+            run, at the pace of the parts done so far (the bar moves a part at a time)."""
+            t = bar.tasks[0]
+            if not t.completed or t.total is None:
+                return None
+            pace = (last_done[0] - t0) / t.completed  # seconds taken per second estimated
+            return max(t.total - t.completed - (time.monotonic() - last_done[0]) / pace, 0.0) * pace
 
         def done(name: str) -> None:
             bar.advance(task, estimate[name])
+            last_done[0] = time.monotonic()
 
         step("offline throughput")
         frames = offline.frames()

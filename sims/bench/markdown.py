@@ -42,10 +42,21 @@ def live_table(result: dict) -> str:
                 cells.append(f"{_ms(p['p50_us'])} / {_ms(p['p99_us'])}, **{e[f'p99_ratio_{system}']}x**; "
                              f"{p['cpu_pct']} % a relay")
                 lost.append(str(p["sent"] - p["received"]))
-        dds = e.get("p99_ratio_cyclonedds")
-        goal = "" if dds is None else ("met" if dds <= 1.0 else f"missed ({dds}x)")
-        rows.append("| " + " | ".join([*cells, " / ".join(lost) + f" of {e['sent']:,}", goal]) + " |")
+        rows.append("| " + " | ".join([*cells, " / ".join(lost) + f" of {e['sent']:,}",
+                                         _goal(e.get("p99_ratio_cyclonedds"))]) + " |")
+        if "fused_p99_us" in e:  # the same rounds: each arm's extractor and estimators in one process
+            ratio = e.get("fused_p99_ratio_cyclonedds")
+            rows.append("| " + " | ".join([
+                f"{e['rate_hz']:g} Hz, processes, arms fused (`--fuse-arms`)",
+                f"{_ms(e['fused_p50_us'])} / {_ms(e['fused_p99_us'])} / {_ms(e['fused_max_us'])}",
+                f"**{round(e['fused_p99_us'] / e['floor_p99_us'], 2)}x**", "",
+                "" if ratio is None else f"**{ratio}x** the Cyclone DDS chain above", "",
+                f"{e['fused_sent'] - e['fused_received']} of {e['fused_sent']:,}", _goal(ratio)]) + " |")
     return "\n".join(rows)
+
+
+def _goal(ratio: float | None) -> str:
+    return "" if ratio is None else ("met" if ratio <= 1.0 else f"missed ({ratio}x)")
 
 
 def scale_table(result: dict) -> str:
