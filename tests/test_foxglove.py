@@ -158,11 +158,15 @@ def test_foxglove_client_sees_every_channel_with_its_schema_and_the_bus_messages
     the four arms as transforms and poses, messages equal to those on the bus; the
     recording has the same channels."""
     port = free_port()
-    server = bus.start("foxglove", "--port", str(port))
     out = tmp_path / "session.mcap"
-    settings = bus.settings()
+    # the test's node is the bus's router, open before anything connects: the server sees
+    # the bridge's frames through it even while the peers' direct links (gossip) are not
+    # up yet (peers do not forward for each other: with the test's node a peer holding the
+    # rendezvous, the server once got none of the bridge's frames, 1 fresh-clone run in 2)
+    settings = load_settings(namespace=bus.namespace, zenoh={"mode": "router", "listen": [bus.endpoint], "connect": []})
     with Node(settings, "test", "publisher") as node:
         ns = node.ns
+        server = bus.start("foxglove", "--port", str(port))
         frames: dict[int, KinematicsFrame] = {}
         node.subscribe(keys.kinematics(ns), KinematicsFrame, lambda f: frames.setdefault(f.header.seq, f))
         watch = Served(node)
