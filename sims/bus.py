@@ -99,18 +99,8 @@ class ZenohBus:
 
 
 def intersects(a: str, b: str) -> bool:
-    """Whether two key expressions (``*`` one chunk, ``**`` any chunks) share a key."""
-    return _match(a.split("/"), b.split("/"))
-
-
-def _match(a: list[str], b: list[str]) -> bool:
-    if not a or not b:
-        return (not a or a == ["**"]) and (not b or b == ["**"])
-    if a[0] == "**":
-        return _match(a[1:], b) or _match(a, b[1:])
-    if b[0] == "**":
-        return _match(a, b[1:]) or _match(a[1:], b)
-    return (a[0] == b[0] or "*" in (a[0], b[0])) and _match(a[1:], b[1:])
+    """Whether two key expressions share a key, by Zenoh's own rule."""
+    return zenoh.KeyExpr(a).intersects(zenoh.KeyExpr(b))
 
 
 class _Entry:

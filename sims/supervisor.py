@@ -47,7 +47,7 @@ from sims import keys
 from sims.config import Settings
 from sims.errors import ConfigError, ServicesError
 from sims.estimators import available
-from sims.runtime import Composition, install_signal_handlers, zenoh_config
+from sims.runtime import Composition, install_signal_handlers, stop_processes, zenoh_config
 from sims.topology import impls_of, instances
 
 GRACE_S = 3.0
@@ -134,6 +134,19 @@ def _port(endpoint: str) -> int | None:
     return int(port) if sep and "/" in head and port.isdigit() else None
 
 
+def _probe(settings: Settings) -> zenoh.Session | None:
+    """A short-lived session of sims up's own, to look at the bus before and while the
+    services start; None when the bus is not reachable (a client's router not up)."""
+    zenoh.try_init_log_from_env()
+    conf = zenoh_config(settings)
+    if json.loads(conf.get_json("mode")) == "client":  # a client waits for its router for good: not the probe
+        conf.insert_json5("connect/timeout_ms", str(round(CLIENT_PROBE_S * 1000)))
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError:
+        return None
+
+
 def check_namespace_free(settings: Settings, wait_s: float = PROBE_S) -> None:
     """Refuse to start a second pipeline where one runs: an arbiter's liveliness token
     in the namespace means two arbiters would publish the MSF."""
@@ -145,13 +158,8 @@ def check_namespace_free(settings: Settings, wait_s: float = PROBE_S) -> None:
             found.append(str(sample.key_expr).rsplit("/", 1)[-1])
             got.set()
 
-    zenoh.try_init_log_from_env()
-    conf = zenoh_config(settings)
-    if json.loads(conf.get_json("mode")) == "client":  # a client waits for its router for good: not the probe
-        conf.insert_json5("connect/timeout_ms", str(round(CLIENT_PROBE_S * 1000)))
-    try:
-        session = zenoh.open(conf)
-    except zenoh.ZError:
+    session = _probe(settings)
+    if session is None:
         # no router yet: nothing to collide with now; the services wait for it
         print(f"sims up: the bus is not reachable yet; namespace {settings.namespace!r} not checked for another "
               "pipeline", file=sys.stderr)
@@ -194,9 +202,8 @@ def wait_for_path(settings: Settings, timeout_s: float = READY_TIMEOUT_S) -> lis
         return [w.rstrip("/-") for w in wanted if not any(k.startswith(w) for k in set(seen))]
 
     end = time.monotonic() + timeout_s
-    try:
-        session = zenoh.open(zenoh_config(settings))
-    except zenoh.ZError:
+    session = _probe(settings)
+    if session is None:
         return missing()
     with session:
         sub = session.liveliness().declare_subscriber(keys.alive_all(settings.namespace), on_token, history=True)
@@ -325,16 +332,7 @@ class Supervisor:
     def shutdown(self) -> None:
         self.stop.set()
         with self._lock:
-            procs = [c.proc for c in self.children if c.proc is not None and c.proc.poll() is None]
-            for p in procs:
-                p.send_signal(signal.SIGTERM)
-            deadline = time.monotonic() + GRACE_S
-            for p in procs:
-                try:
-                    p.wait(timeout=max(0.0, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop_processes((c.proc for c in self.children), GRACE_S)
             for c in self.children:
                 if c.reader is not None:
                     c.reader.join(timeout=1.0)

@@ -271,12 +271,17 @@ def test_up_restarts_a_crashed_service_and_stops_cleanly(bus) -> None:
             assert not os.path.exists(f"/proc/{pid}") or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
 
 
-def test_in_process_composition_gives_the_same_trace(bus, tmp_path) -> None:
+def _simulated_and_offline(tmp_path: Path) -> tuple[Path, dict[int, float]]:
+    """A 6 s simulated recording and its offline MSF trace (seq -> msf)."""
     recording = tmp_path / "run.mcap"
     assert run_cli("sim", "--duration", "6", "--seed", "5", "--out", str(recording)).returncode == 0
     offline = tmp_path / "offline.csv"
     assert run_cli("offline", str(recording), "--out", str(offline), *SAME).returncode == 0
-    expected = read_trace(offline)
+    return recording, read_trace(offline)
+
+
+def test_in_process_composition_gives_the_same_trace(bus, tmp_path) -> None:
+    recording, expected = _simulated_and_offline(tmp_path)
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
         watch.serve(0.5)
@@ -296,11 +301,7 @@ def test_in_process_composition_gives_the_same_trace(bus, tmp_path) -> None:
 def test_fused_arms_give_the_same_trace_and_each_arm_is_one_process(bus, tmp_path) -> None:
     """``sims up --fuse-arms``: each arm's extractor and estimator in one process (one hop
     fewer); the MSF trace is the offline one, and the bus sees each service as before."""
-    recording = tmp_path / "run.mcap"
-    assert run_cli("sim", "--duration", "6", "--seed", "5", "--out", str(recording)).returncode == 0
-    offline = tmp_path / "offline.csv"
-    assert run_cli("offline", str(recording), "--out", str(offline), *SAME).returncode == 0
-    expected = read_trace(offline)
+    recording, expected = _simulated_and_offline(tmp_path)
     with Node(bus.settings(), "test", "watch") as node:
         watch = Watch(node)
         features: set[str] = set()

@@ -28,8 +28,9 @@ import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 from sims.bench import _pct, live
 from sims.codec import decode, encode
@@ -75,6 +76,34 @@ def _native_decoder():  # noqa: ANN202 - msgspec's structs, built only when aske
     return structs, models
 
 
+def _per_call(ways: dict[str, Callable[[Any], object]], inputs: Callable[[bool], Iterable[Any]], runs: int,
+              cold_label: str, digits: int) -> dict:
+    """Each way timed call by call on ``inputs(cold)``, hot and cold (10 ms asleep before
+    each call: the caches are the machine's), the ways interleaved run by run; the medians
+    over the runs of each run's p50 and p99 (us)."""
+    def timed(fn: Callable[[Any], object], cold: bool) -> tuple[float, float]:
+        out = []
+        for x in inputs(cold):
+            if cold:
+                time.sleep(0.01)
+            t = time.perf_counter_ns()
+            fn(x)
+            out.append((time.perf_counter_ns() - t) / 1000)
+        return statistics.median(out), _pct(out, 0.99)
+
+    result = {}
+    for cold in (False, True):
+        got: dict[str, list[tuple[float, float]]] = {k: [] for k in ways}
+        for _ in range(runs):
+            for name, fn in ways.items():
+                got[name].append(timed(fn, cold))
+        for name, v in got.items():
+            result[f"{cold_label if cold else 'hot'}, {name}"] = {
+                "p50_us": round(statistics.median(x[0] for x in v), digits),
+                "p99_us": round(statistics.median(x[1] for x in v), digits)}
+    return result
+
+
 def decode_lever(runs: int = 3) -> dict:
     try:
         structs, models = _native_decoder()
@@ -86,27 +115,7 @@ def decode_lever(runs: int = 3) -> dict:
     ways = {"msgpack + pydantic (the codec)": lambda b: decode(b, KinematicsFrame),
             "msgspec, building the pydantic models": models, "msgspec structs alone": structs}
 
-    def timed(fn: Callable[[bytes], object], cold: bool) -> tuple[float, float]:
-        out = []
-        for b in frames:
-            if cold:
-                time.sleep(0.01)
-            t = time.perf_counter_ns()
-            fn(b)
-            out.append((time.perf_counter_ns() - t) / 1000)
-        return statistics.median(out), _pct(out, 0.99)
-
-    result = {}
-    for cold in (False, True):
-        got: dict[str, list] = {k: [] for k in ways}
-        for _ in range(runs):
-            for name, fn in ways.items():
-                got[name].append(timed(fn, cold))
-        for name, v in got.items():
-            result[f"{'cold' if cold else 'hot'}, {name}"] = {
-                "p50_us": round(statistics.median(x[0] for x in v), 1),
-                "p99_us": round(statistics.median(x[1] for x in v), 1)}
-    return result
+    return _per_call(ways, lambda cold: frames, runs, "cold", 1)
 
 
 def hops_lever(runs: int = 3) -> dict:
@@ -204,30 +213,11 @@ def local_lever(runs: int = 3) -> dict:
         session.declare_subscriber("bench/local", zenoh.handlers.Callback(arrived, indirect=False))
         pub = session.declare_publisher("bench/local", express=True)
         time.sleep(0.3)
-        ways = {"zenoh put, same session": lambda: pub.put(payload),
-                "direct call": lambda: got.append(payload),
-                "decode of the features (kept either way)": lambda: decode(payload, Features)}
-
-        def timed(fn: Callable[[], object], cold: bool) -> tuple[float, float]:
-            out = []
-            for _ in range(300 if cold else 5000):
-                if cold:
-                    time.sleep(0.01)
-                t = time.perf_counter_ns()
-                fn()
-                out.append((time.perf_counter_ns() - t) / 1000)
-            return statistics.median(out), _pct(out, 0.99)
-
-        result = {}
-        for cold in (False, True):
-            per: dict[str, list] = {k: [] for k in ways}
-            for _ in range(runs):
-                for name, fn in ways.items():
-                    per[name].append(timed(fn, cold))
-            for name, v in per.items():
-                result[f"{'cold (every 10 ms)' if cold else 'hot'}, {name}"] = {
-                    "p50_us": round(statistics.median(x[0] for x in v), 2),
-                    "p99_us": round(statistics.median(x[1] for x in v), 2)}
+        ways: dict[str, Callable[[object], object]] = {
+            "zenoh put, same session": lambda _: pub.put(payload),
+            "direct call": lambda _: got.append(payload),
+            "decode of the features (kept either way)": lambda _: decode(payload, Features)}
+        result = _per_call(ways, lambda cold: range(300 if cold else 5000), runs, "cold (every 10 ms)", 2)
     return result
 
 
